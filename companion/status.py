@@ -34,3 +34,4 @@ class Health(IntFlag):
     NEIGHBOURS_OK = 16  # every needed neighbour is alive and fresh
     BARRIER_FAULT = 32  # some pair at or inside its collision distance plus margin
     GEOFENCE = 64  # outside the mission geofence
+    CONVERGED = 128  # its own edges and volume tuples are within the convergence tolerances
