@@ -1,0 +1,600 @@
+"""The Zenoh mesh of one companion: own state out, watched agents in, liveliness, commands.
+
+Key space (``<p>`` = transport prefix, ``<m>`` = mission name):
+``<p>/<m>/agent/<id>/state`` (72-byte state message), ``<p>/<m>/alive/<id>`` (liveliness token),
+``<p>/<m>/cmd`` (24-byte command message).
+
+Session topology (see :func:`mesh_config_for`): zenoh >= 1.9 peers do not relay, so in peer mode
+each agent connects directly to every agent it watches (agent index i listens on
+``tcp/127.0.0.1:(base_port + i)``); in client mode every agent connects to the router(s).
+
+Receive path: one subscriber per watched agent, on that agent's exact key (publishers only send
+to sessions that subscribe, so the cost stays O(N*k)), with a light callback that decodes and
+inserts into the locked :class:`~companion.mesh.table.NeighbourTable` (a struct unpack and a
+dict update, microseconds). A callback rather than a polled ``RingChannel(1)`` because every
+sample must be counted (a ring would silently overwrite a malformed sample by the next good
+one), the receive time must be stamped on arrival, and ages stay correct even when the loop does
+not poll. The callback's FIFO (256) sits between Zenoh's RX thread and the Python thread, so the
+RX thread is never blocked by a slow consumer. Commands are rare: they go to a polled
+``RingChannel`` (never blocks RX, no extra thread).
+
+Shutdown: :meth:`Mesh.close` undeclares every subscriber explicitly before closing the session
+(a live callback subscriber otherwise hangs interpreter exit, zenoh-python #434); it is also
+registered to run before Python joins threads at exit. Use :func:`install_signal_handlers` in a
+CLI so SIGTERM/SIGINT raise ``SystemExit``/``KeyboardInterrupt`` and ``finally``/``with`` close
+the mesh. Never ``fork()`` after a session is open (use the ``spawn`` start method).
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import os
+import signal
+import threading
+import time
+import weakref
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from companion.errors import UserError
+from companion.mesh.messages import (
+    AgentState,
+    Command,
+    DecodeError,
+    decode_command,
+    encode_command,
+    encode_state,
+    parse_command_name,
+)
+from companion.mesh.table import NeighbourTable, PeerView
+from companion.status import Health, Phase
+
+_FORBIDDEN_KEY_CHARS = set("/*$?#")
+
+
+class MeshError(UserError):
+    """The Zenoh session could not be opened or used (one line: what failed and the fix)."""
+
+
+def _check_chunk(value: str, what: str) -> None:
+    if not value or any(c in _FORBIDDEN_KEY_CHARS for c in value) or value != value.strip():
+        raise ValueError(
+            f"{what} {value!r} is not usable in a Zenoh key (empty, spaces at the ends, or one of "
+            "'/ * $ ? #')"
+        )
+
+
+@dataclass
+class MeshConfig:
+    """Zenoh session settings of one companion (or of the operator when ``agent_id`` is 0).
+
+    ``prefix`` may contain '/' (several key chunks); ``mission`` is one key chunk.
+    ``listen`` / ``connect``: Zenoh endpoints such as ``tcp/127.0.0.1:7447``.
+    ``multicast_interface`` "" = multicast scouting off (tests, SITL); a name (e.g. "wlan0")
+    turns multicast scouting with peer autoconnect on, on that interface (field).
+    ``lease_ms``: link lease; a frozen peer or dead link is declared gone after about this.
+    ``stale_after_ms`` / ``lost_after_ms``: neighbour table classification thresholds.
+    """
+
+    prefix: str
+    mission: str
+    agent_id: int
+    mode: str = "peer"
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    multicast_interface: str = ""
+    lease_ms: int = 1000
+    stale_after_ms: int = 250
+    lost_after_ms: int = 1000
+    scouting_delay_ms: int = 50
+    timestamping: bool = False
+
+    def __post_init__(self) -> None:
+        for chunk in self.prefix.split("/"):
+            _check_chunk(chunk, "transport prefix chunk")
+        _check_chunk(self.mission, "mission name")
+        if self.mode not in ("peer", "client"):
+            raise ValueError(f"mode {self.mode!r} must be 'peer' or 'client'")
+        if self.agent_id < 0:
+            raise ValueError("agent_id must be positive (0 = operator)")
+        if self.lease_ms <= 0:
+            raise ValueError("lease_ms must be > 0")
+        if not 0 < self.stale_after_ms <= self.lost_after_ms:
+            raise ValueError("need 0 < stale_after_ms <= lost_after_ms")
+
+    # key expressions
+    @property
+    def base_key(self) -> str:
+        """``<prefix>/<mission>``."""
+        return f"{self.prefix}/{self.mission}"
+
+    def state_key(self, agent_id: int) -> str:
+        """State key of ``agent_id``."""
+        return f"{self.base_key}/agent/{agent_id}/state"
+
+    def alive_key(self, agent_id: int) -> str:
+        """Liveliness token key of ``agent_id``."""
+        return f"{self.base_key}/alive/{agent_id}"
+
+    @property
+    def alive_pattern(self) -> str:
+        """Key expression matching every agent's liveliness token."""
+        return f"{self.base_key}/alive/*"
+
+    @property
+    def cmd_key(self) -> str:
+        """Operator command key."""
+        return f"{self.base_key}/cmd"
+
+    def zenoh_config(self) -> zenoh.Config:
+        """The ``zenoh.Config`` for this mesh (JSON5 built from the fields)."""
+        scouting: dict[str, Any] = {"delay": self.scouting_delay_ms, "gossip": {"enabled": False}}
+        if self.multicast_interface:
+            scouting["multicast"] = {
+                "enabled": True,
+                "interface": self.multicast_interface,
+                "ttl": 1,
+                "autoconnect": {"peer": ["peer", "router"], "client": ["router"]},
+                "listen": {"peer": True, "client": False},
+            }
+        else:
+            scouting["multicast"] = {"enabled": False}
+        conf: dict[str, Any] = {
+            "mode": self.mode,
+            "listen": {"endpoints": list(self.listen)},
+            "connect": {"endpoints": list(self.connect)},
+            "scouting": scouting,
+            "timestamping": {"enabled": bool(self.timestamping)},
+            "transport": {"link": {"tx": {"lease": int(self.lease_ms)}}},
+        }
+        if self.agent_id:
+            conf["metadata"] = {"name": f"{self.base_key}/{self.agent_id}"}
+        return zenoh.Config.from_json5(json.dumps(conf))
+
+
+def _peer_endpoint(base_port: int, index: int) -> str:
+    return f"tcp/127.0.0.1:{base_port + index}"
+
+
+def mesh_config_for(
+    mission: Any,
+    agent_id: int | None,
+    base_port_override: int | None = None,
+    watch_ids: Iterable[int] | None = None,
+) -> MeshConfig:
+    """Build the :class:`MeshConfig` of agent ``agent_id`` (None/0 = operator) from a Mission.
+
+    Peer mode, ``multicast_interface`` empty (tests, SITL on one host): agent index i listens
+    on ``tcp/127.0.0.1:(base_port + i)`` and connects directly to the endpoint of every agent
+    it watches (``watch_ids``, default every other agent), because zenoh >= 1.9 peers do not
+    relay: a sample only reaches a session it has a direct link to. ``[transport] endpoints``
+    are added as extra connect endpoints. The operator connects to every agent.
+    Peer mode with ``multicast_interface`` set (field, one drone per host): listen on
+    ``tcp/0.0.0.0:(base_port + i)`` and discover peers by multicast scouting on that interface.
+    Client mode: connect to the router ``endpoints``, listen on nothing.
+    Lease and stale/lost thresholds come from ``[transport]``.
+    """
+    t = mission.transport
+    name = mission.mission.name
+    src = str(getattr(mission, "path", "mission"))
+    ids = [int(a.id) for a in mission.agents]
+    base_port = int(base_port_override if base_port_override is not None else t.base_port)
+    own = int(agent_id or 0)
+    if own and own not in ids:
+        raise UserError(f"{src}: agents: no agent with id {own}; use one of {ids}")
+    watch = [i for i in (ids if watch_ids is None else watch_ids) if i != own]
+    listen: list[str] = []
+    connect: list[str] = []
+    if t.mode == "peer":
+        if own:
+            idx = ids.index(own)
+            host = "0.0.0.0" if t.multicast_interface else "127.0.0.1"
+            listen.append(f"tcp/{host}:{base_port + idx}")
+        if not t.multicast_interface:
+            connect.extend(_peer_endpoint(base_port, ids.index(j)) for j in watch if j in ids)
+        connect.extend(e for e in t.endpoints if e not in connect)
+    else:
+        if not t.endpoints:
+            raise UserError(
+                f"{src}: transport.endpoints: client mode needs router endpoints; "
+                'add e.g. endpoints = ["tcp/192.168.1.10:7447"] or use mode = "peer"'
+            )
+        connect.extend(t.endpoints)
+    try:
+        return MeshConfig(
+            prefix=t.prefix,
+            mission=name,
+            agent_id=own,
+            mode=t.mode,
+            listen=listen,
+            connect=connect,
+            multicast_interface=t.multicast_interface,
+            lease_ms=int(t.lease_ms),
+            stale_after_ms=int(t.stale_after_ms),
+            lost_after_ms=int(t.lost_after_ms),
+        )
+    except ValueError as exc:
+        raise UserError(f"{src}: transport: {exc}; fix the mission name or [transport]") from None
+
+
+# ---- process-exit safety ----------------------------------------------------------------
+
+_open_meshes: weakref.WeakSet[Mesh] = weakref.WeakSet()
+
+
+def _close_all_at_exit() -> None:
+    for m in list(_open_meshes):
+        try:
+            m.close()
+        except Exception:  # noqa: BLE001 - exit path: never raise
+            pass
+
+
+# threading._register_atexit runs before non-daemon threads are joined (plain atexit runs
+# after, too late for zenoh's callback threads).
+_register = getattr(threading, "_register_atexit", None)
+if _register is not None:
+    _register(_close_all_at_exit)
+
+
+def install_signal_handlers() -> None:
+    """Make SIGTERM raise ``SystemExit(143)`` and SIGINT ``KeyboardInterrupt`` in the main thread.
+
+    So ``with Mesh(...)`` / ``finally`` blocks run and the session closes. After the first
+    signal the default handler is restored, so a second signal stops a stuck process.
+    Call from the main thread only (a no-op elsewhere).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def _term(signum: int, _frame: object) -> None:
+        signal.signal(signum, signal.SIG_DFL)
+        raise SystemExit(128 + signum)
+
+    def _int(signum: int, _frame: object) -> None:
+        signal.signal(signum, signal.SIG_DFL)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)
+    signal.signal(signal.SIGINT, _int)
+
+
+# ---- the mesh ---------------------------------------------------------------------------
+
+
+class Mesh:
+    """One companion's Zenoh mesh. Context manager; thread-safe; callbacks never raise.
+
+    ``watch_ids``: agents whose states are subscribed (own id ignored). ``cfg.agent_id`` 0 =
+    operator: no state publisher, no liveliness token, but commands can be sent and liveliness
+    observed.
+    """
+
+    def __init__(self, cfg: MeshConfig, watch_ids: Iterable[int]) -> None:
+        self.cfg = cfg
+        self.agent_id = cfg.agent_id
+        self.watch_ids = tuple(
+            i for i in dict.fromkeys(int(x) for x in watch_ids) if i != cfg.agent_id
+        )
+        self.neighbours = NeighbourTable(
+            self.watch_ids,
+            own_id=cfg.agent_id or None,
+            stale_after_ns=cfg.stale_after_ms * 1_000_000,
+            lost_after_ns=cfg.lost_after_ms * 1_000_000,
+        )
+        self._lock = threading.Lock()
+        self._closed = False
+        self._pid = os.getpid()
+        self._seq = 0
+        self._cmd_seq = 0
+        self._own_counters = dict.fromkeys(
+            (
+                "published",
+                "publish_errors",
+                "commands_sent",
+                "commands_received",
+                "commands_malformed",
+                "commands_duplicate",
+                "callback_errors",
+            ),
+            0,
+        )
+        self._seen_cmds: collections.deque[tuple[int, int, int]] = collections.deque(maxlen=256)
+        self._subs: list[Any] = []
+        self._pub: Any = None
+        self._token: Any = None
+        self._alive_sub: Any = None
+        self._cmd_sub: Any = None
+        try:
+            self._session = zenoh.open(cfg.zenoh_config())
+        except zenoh.ZError as exc:
+            raise MeshError(
+                f"zenoh: cannot open the session (listen {cfg.listen}, connect {cfg.connect}): "
+                f"{exc}; choose another [transport] base_port or stop the process using it"
+            ) from None
+        _open_meshes.add(self)
+        try:
+            self._declare()
+        except BaseException:
+            self.close()
+            raise
+
+    def _declare(self) -> None:
+        s = self._session
+        cfg = self.cfg
+        for aid in self.watch_ids:
+            self._subs.append(s.declare_subscriber(cfg.state_key(aid), self._state_cb(aid)))
+        self._cmd_sub = s.declare_subscriber(cfg.cmd_key, zenoh.handlers.RingChannel(64))
+        self._alive_sub = s.liveliness().declare_subscriber(
+            cfg.alive_pattern, self._on_alive, history=True
+        )
+        if self.agent_id:
+            self._pub = s.declare_publisher(
+                cfg.state_key(self.agent_id),
+                congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.REAL_TIME,
+                express=True,
+            )
+            self._token = s.liveliness().declare_token(cfg.alive_key(self.agent_id))
+
+    # ---- callbacks (run on zenoh's Python callback threads; must never raise) -------------
+
+    def _state_cb(self, aid: int):
+        table = self.neighbours
+
+        def on_state(sample: zenoh.Sample) -> None:
+            try:
+                rx_ns = time.monotonic_ns()
+                rx_wall = time.time_ns()
+                table.offer(aid, sample.payload.to_bytes(), rx_ns, rx_wall)
+            except Exception:  # noqa: BLE001 - a callback must never raise
+                self._bump("callback_errors")
+
+        return on_state
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            last = str(sample.key_expr).rsplit("/", 1)[-1]
+            aid = int(last)
+            if aid <= 0:
+                return
+            self.neighbours.set_alive(aid, sample.kind == zenoh.SampleKind.PUT)
+        except Exception:  # noqa: BLE001 - foreign tokens with non-integer ids are ignored
+            self._bump("callback_errors")
+
+    def _bump(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._own_counters[name] += n
+
+    # ---- publishing ---------------------------------------------------------------------
+
+    def _check_usable(self) -> bool:
+        if os.getpid() != self._pid:
+            raise RuntimeError("a Mesh cannot be used in a forked child; open it after the fork")
+        return not self._closed
+
+    def next_state(
+        self,
+        pos_enu_m: Sequence[float] | np.ndarray,
+        vel_enu_mps: Sequence[float] | np.ndarray,
+        phase: Phase,
+        health: Health,
+        t_ns: int | None = None,
+    ) -> AgentState:
+        """Build this agent's next state (sequence +1, sender time ``time.time_ns()``)."""
+        with self._lock:
+            self._seq += 1
+            seq = self._seq
+        return AgentState(
+            agent_id=self.agent_id,
+            seq=seq,
+            t_ns=time.time_ns() if t_ns is None else t_ns,
+            pos_enu_m=np.asarray(pos_enu_m, dtype=float),
+            vel_enu_mps=np.asarray(vel_enu_mps, dtype=float),
+            phase=phase,
+            health=health,
+        )
+
+    def publish(self, state: AgentState) -> None:
+        """Publish this agent's state (DROP, REAL_TIME, express). Never blocks for long.
+
+        Raises ValueError if ``state`` is not this agent's or not encodable (non-finite);
+        after :meth:`close` it is a no-op. A Zenoh error is counted in ``publish_errors``.
+        """
+        if state.agent_id != self.agent_id or self._pub is None:
+            raise ValueError(f"state of agent {state.agent_id} published by agent {self.agent_id}")
+        payload = encode_state(state)
+        if not self._check_usable():
+            return
+        try:
+            self._pub.put(payload)
+        except zenoh.ZError:
+            self._bump("publish_errors")
+            return
+        self._bump("published")
+
+    # ---- reading ------------------------------------------------------------------------
+
+    def table(self, now_ns: int | None = None) -> dict[int, PeerView]:
+        """Views of the watched agents at ``now_ns`` (``time.monotonic_ns()``, default now)."""
+        views = self.neighbours.views(now_ns)
+        return {i: views[i] for i in self.watch_ids if i in views}
+
+    def relative_positions(
+        self,
+        own_pos_enu: Sequence[float] | np.ndarray,
+        spec_ids: Sequence[int],
+        now_ns: int | None = None,
+        stale_after_ns: int | None = None,
+    ) -> np.ndarray:
+        """r_ij = q_j - q_i (ENU m), (N, 3) in ``spec_ids`` order; NaN rows = unknown/stale/lost."""
+        return self.neighbours.relative_positions(own_pos_enu, spec_ids, now_ns, stale_after_ns)
+
+    def alive(self) -> set[int]:
+        """Ids whose liveliness token is present (own id excluded)."""
+        return self.neighbours.alive_ids() - {self.agent_id}
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Table counters (received, accepted, dropped_*, ...) plus publish/command counters."""
+        c = self.neighbours.counters()
+        with self._lock:
+            c.update(self._own_counters)
+        return c
+
+    def wait_for_peers(self, ids: Iterable[int], timeout_s: float) -> set[int]:
+        """Wait up to ``timeout_s`` until every id in ``ids`` has a liveliness token.
+
+        Returns the subset present when it returns (all of them, or what was there at timeout).
+        """
+        want = set(ids) - {self.agent_id}
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            present = self.alive() & want
+            if present == want or time.monotonic() >= deadline:
+                return present
+            time.sleep(0.01)
+
+    def wait_for_states(self, ids: Iterable[int], timeout_s: float) -> set[int]:
+        """Wait up to ``timeout_s`` until every id in ``ids`` has a FRESH sample; returns those."""
+        want = set(ids) - {self.agent_id}
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            views = self.neighbours.views()
+            fresh = {i for i in want if i in views and views[i].usable}
+            if fresh == want or time.monotonic() >= deadline:
+                return fresh
+            time.sleep(0.01)
+
+    # ---- commands -----------------------------------------------------------------------
+
+    def send_command(self, cmd: str, target: int = 0, repeats: int = 1) -> Command:
+        """Send an operator command ("start", "land", "abort") to ``target`` (0 = everyone).
+
+        The same message is put ``repeats`` times (receivers drop the duplicates), which covers
+        a lost sample under DROP congestion control. Raises ValueError for an unknown command.
+        """
+        kind = parse_command_name(cmd)
+        with self._lock:
+            self._cmd_seq += 1
+            seq = self._cmd_seq
+        c = Command(kind=kind, sender=self.agent_id, target=target, seq=seq, t_ns=time.time_ns())
+        payload = encode_command(c)
+        if not self._check_usable():
+            return c
+        for _ in range(max(1, repeats)):
+            try:
+                self._session.put(
+                    self.cfg.cmd_key,
+                    payload,
+                    priority=zenoh.Priority.REAL_TIME,
+                    congestion_control=zenoh.CongestionControl.DROP,
+                    express=True,
+                )
+            except zenoh.ZError:
+                self._bump("publish_errors")
+        self._bump("commands_sent")
+        return c
+
+    def poll_command_messages(self) -> list[Command]:
+        """Commands received since the last poll that apply to this agent (oldest first)."""
+        out: list[Command] = []
+        if self._closed or self._cmd_sub is None:
+            return out
+        while True:
+            try:
+                sample = self._cmd_sub.try_recv()
+            except zenoh.ZError:
+                break
+            if sample is None:
+                break
+            try:
+                c = decode_command(sample.payload.to_bytes())
+            except DecodeError:
+                self._bump("commands_malformed")
+                continue
+            key = (c.sender, c.seq, c.t_ns)
+            if key in self._seen_cmds:
+                self._bump("commands_duplicate")
+                continue
+            self._seen_cmds.append(key)
+            self._bump("commands_received")
+            if self.agent_id == 0 or c.applies_to(self.agent_id):
+                out.append(c)
+        return out
+
+    def poll_commands(self) -> list[str]:
+        """Names ("start", "land", "abort") of the commands received since the last poll."""
+        return [c.name for c in self.poll_command_messages()]
+
+    # ---- shutdown -----------------------------------------------------------------------
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` ran."""
+        return self._closed
+
+    def close(self) -> None:
+        """Undeclare everything, then close the session. Idempotent; never raises; bounded."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        if os.getpid() != self._pid:
+            return  # a forked child must not touch the parent's session
+        items = [*self._subs, self._alive_sub, self._cmd_sub, self._token, self._pub]
+        for obj in items:
+            if obj is None:
+                continue
+            try:
+                obj.undeclare()
+            except Exception:  # noqa: BLE001 - best effort; the session close follows
+                pass
+        self._subs.clear()
+        try:
+            self._session.close()
+        except Exception:  # noqa: BLE001
+            pass
+        _open_meshes.discard(self)
+
+    def __enter__(self) -> Mesh:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover - safety net only
+        try:
+            if not self._closed:
+                self.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def send_operator_command(
+    mission: Any,
+    cmd: str,
+    target: int = 0,
+    base_port_override: int | None = None,
+    timeout_s: float = 3.0,
+    repeats: int = 3,
+) -> set[int]:
+    """Send ``cmd`` to the agents of ``mission`` from a short-lived operator session.
+
+    Waits up to ``timeout_s`` for the agents' liveliness tokens (so the links are up), sends
+    the command ``repeats`` times, and returns the ids that were present (reached).
+    """
+    parse_command_name(cmd)  # ValueError before opening anything
+    cfg = mesh_config_for(mission, None, base_port_override)
+    ids = [int(a.id) for a in mission.agents]
+    with Mesh(cfg, watch_ids=()) as mesh:
+        present = mesh.wait_for_peers(ids if target == 0 else [target], timeout_s)
+        if present:
+            mesh.send_command(cmd, target=target, repeats=repeats)
+            time.sleep(0.05)  # let the express puts leave before the session closes
+        return present

@@ -1,0 +1,280 @@
+"""The neighbour table: latest state per agent, drop counters, liveliness, ages, and r_ij.
+
+Pure and thread-safe (one lock, no Zenoh inside): the Zenoh layer feeds it raw payloads from its
+receive threads, the control loop reads views and relative positions from its own thread.
+
+Clocks: ``rx_ns`` / ``now_ns`` are the receiver's ``time.monotonic_ns()`` (ages never compare
+two machines' clocks); ``t_ns`` inside a state is the sender's ``time.time_ns()`` and is used
+only to order samples and, on one host or with synced clocks, to measure latency.
+
+Ordering rule (per agent): a sample is accepted if it is the first one, or its ``seq`` is larger
+than the last accepted one. A sample whose ``seq`` is not larger is a *publisher restart* (and
+accepted, counted in ``publisher_restarts``) if the agent's liveliness token was lost since the
+last accepted sample, or if its sender time ``t_ns`` is later than the last accepted one (a
+restarted process starts again at seq 0 with a later clock); otherwise it is dropped as
+out-of-order (a duplicate or a reordered/replayed old sample).
+
+Classification (per agent, at ``now_ns``): UNKNOWN (no sample, token never lost), FRESH (age
+<= stale_after), STALE (age <= lost_after), LOST (older, or its liveliness token disappeared
+after the latest sample arrived).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+from companion.mesh.messages import AgentState, DecodeError, DecodeReason, decode_state
+
+COUNTER_NAMES = (
+    "received",  # every payload offered to the table (good or bad)
+    "accepted",
+    "dropped_malformed",  # wrong size, unknown version, field out of range
+    "dropped_miskeyed",  # id in the payload differs from the key's id
+    "dropped_out_of_order",  # seq not newer (duplicate, reordered, replayed)
+    "dropped_nonfinite",  # NaN/inf position or velocity
+    "publisher_restarts",  # sequence reset accepted (see module docstring)
+    "liveliness_lost",  # token disappearances of known agents
+)
+
+_REASON_COUNTER = {
+    DecodeReason.SIZE: "dropped_malformed",
+    DecodeReason.VERSION: "dropped_malformed",
+    DecodeReason.FIELD: "dropped_malformed",
+    DecodeReason.MISKEYED: "dropped_miskeyed",
+    DecodeReason.NONFINITE: "dropped_nonfinite",
+}
+
+
+class PeerStatus(IntEnum):
+    """Usability of an agent's latest sample."""
+
+    UNKNOWN = 0  # nothing received yet
+    FRESH = 1  # age <= stale_after: usable by the control law
+    STALE = 2  # stale_after < age <= lost_after: not used, the agent may come back
+    LOST = 3  # age > lost_after, or its liveliness token disappeared
+
+
+@dataclass(frozen=True)
+class PeerView:
+    """What the table knows about one agent at ``now_ns``.
+
+    ``age_ns`` = now - monotonic receive time of the latest sample (None if none);
+    ``alive`` = its liveliness token is present (None if never seen either way);
+    ``latency_ns`` = receive wall time - sender ``t_ns`` of the latest sample (same-host or
+    clock-synced setups only).
+    """
+
+    agent_id: int
+    state: AgentState | None
+    rx_ns: int | None
+    age_ns: int | None
+    alive: bool | None
+    status: PeerStatus
+    latency_ns: int | None
+
+    @property
+    def usable(self) -> bool:
+        """True if the control law may use this agent's state (FRESH)."""
+        return self.status == PeerStatus.FRESH
+
+
+class _Entry:
+    __slots__ = ("state", "rx_ns", "rx_wall_ns", "alive", "lost_at_ns", "reset_pending")
+
+    def __init__(self) -> None:
+        self.state: AgentState | None = None
+        self.rx_ns: int | None = None
+        self.rx_wall_ns: int | None = None
+        self.alive: bool | None = None
+        self.lost_at_ns: int | None = None  # monotonic time the token disappeared
+        self.reset_pending = False  # token lost since the last accepted sample
+
+
+class NeighbourTable:
+    """Latest sample per agent, thread-safe.
+
+    ``watch_ids``: agents whose views are always reported (UNKNOWN until heard); samples of
+    other agents are still kept. ``own_id``: this agent (its row in relative positions is 0).
+    """
+
+    def __init__(
+        self,
+        watch_ids: Iterable[int] = (),
+        own_id: int | None = None,
+        stale_after_ns: int = 250_000_000,
+        lost_after_ns: int = 1_000_000_000,
+        clock: Callable[[], int] = time.monotonic_ns,
+        wall_clock: Callable[[], int] = time.time_ns,
+    ) -> None:
+        if stale_after_ns <= 0 or lost_after_ns < stale_after_ns:
+            raise ValueError("need 0 < stale_after_ns <= lost_after_ns")
+        self.watch_ids = tuple(dict.fromkeys(int(i) for i in watch_ids))
+        self.own_id = own_id
+        self.stale_after_ns = int(stale_after_ns)
+        self.lost_after_ns = int(lost_after_ns)
+        self._clock = clock
+        self._wall_clock = wall_clock
+        self._lock = threading.Lock()
+        self._entries: dict[int, _Entry] = {i: _Entry() for i in self.watch_ids}
+        self._counters = dict.fromkeys(COUNTER_NAMES, 0)
+        self.last_drop_reason: str | None = None
+
+    # ---- feeding -------------------------------------------------------------------------
+
+    def offer(
+        self,
+        key_agent_id: int,
+        payload: bytes | bytearray | memoryview,
+        rx_ns: int | None = None,
+        rx_wall_ns: int | None = None,
+    ) -> bool:
+        """Decode a payload received on agent ``key_agent_id``'s state key and insert it.
+
+        Returns True if accepted. Never raises on bad payloads: they are counted and dropped.
+        ``rx_ns`` (monotonic) and ``rx_wall_ns`` default to the table's clocks now.
+        """
+        rx_ns = self._clock() if rx_ns is None else rx_ns
+        rx_wall_ns = self._wall_clock() if rx_wall_ns is None else rx_wall_ns
+        try:
+            state = decode_state(payload, key_agent_id)
+        except DecodeError as exc:
+            with self._lock:
+                self._counters["received"] += 1
+                self._counters[_REASON_COUNTER.get(exc.reason, "dropped_malformed")] += 1
+                self.last_drop_reason = str(exc)
+            return False
+        return self._insert(state, rx_ns, rx_wall_ns, count_received=True)
+
+    def insert(
+        self, state: AgentState, rx_ns: int | None = None, rx_wall_ns: int | None = None
+    ) -> bool:
+        """Insert an already-decoded state (e.g. from another sensing source); True if accepted."""
+        if not (np.all(np.isfinite(state.pos_enu_m)) and np.all(np.isfinite(state.vel_enu_mps))):
+            with self._lock:
+                self._counters["received"] += 1
+                self._counters["dropped_nonfinite"] += 1
+            return False
+        rx_ns = self._clock() if rx_ns is None else rx_ns
+        rx_wall_ns = self._wall_clock() if rx_wall_ns is None else rx_wall_ns
+        return self._insert(state, rx_ns, rx_wall_ns, count_received=True)
+
+    def _insert(self, s: AgentState, rx_ns: int, rx_wall_ns: int, count_received: bool) -> bool:
+        with self._lock:
+            if count_received:
+                self._counters["received"] += 1
+            e = self._entries.get(s.agent_id)
+            if e is None:
+                e = self._entries[s.agent_id] = _Entry()
+            prev = e.state
+            if prev is not None and s.seq <= prev.seq:
+                if e.reset_pending or s.t_ns > prev.t_ns:
+                    self._counters["publisher_restarts"] += 1
+                else:
+                    self._counters["dropped_out_of_order"] += 1
+                    self.last_drop_reason = (
+                        f"out_of_order: agent {s.agent_id} seq {s.seq} <= {prev.seq}"
+                    )
+                    return False
+            e.state = s
+            e.rx_ns = rx_ns
+            e.rx_wall_ns = rx_wall_ns
+            e.reset_pending = False
+            self._counters["accepted"] += 1
+            return True
+
+    def set_alive(self, agent_id: int, alive: bool, now_ns: int | None = None) -> None:
+        """Record a liveliness token appearing (True) or disappearing (False) for ``agent_id``."""
+        now_ns = self._clock() if now_ns is None else now_ns
+        with self._lock:
+            e = self._entries.get(agent_id)
+            if e is None:
+                e = self._entries[agent_id] = _Entry()
+            if alive:
+                e.alive = True
+            else:
+                if e.alive:
+                    self._counters["liveliness_lost"] += 1
+                e.alive = False
+                e.lost_at_ns = now_ns
+                e.reset_pending = True
+
+    # ---- reading -------------------------------------------------------------------------
+
+    def _view(self, agent_id: int, e: _Entry, now_ns: int, stale_after_ns: int) -> PeerView:
+        if e.state is None or e.rx_ns is None:
+            status = PeerStatus.LOST if e.alive is False else PeerStatus.UNKNOWN
+            return PeerView(agent_id, None, None, None, e.alive, status, None)
+        age = now_ns - e.rx_ns
+        if e.alive is False and e.lost_at_ns is not None and e.rx_ns <= e.lost_at_ns:
+            status = PeerStatus.LOST
+        elif age > self.lost_after_ns:
+            status = PeerStatus.LOST
+        elif age > stale_after_ns:
+            status = PeerStatus.STALE
+        else:
+            status = PeerStatus.FRESH
+        latency = None if e.rx_wall_ns is None else e.rx_wall_ns - e.state.t_ns
+        return PeerView(agent_id, e.state, e.rx_ns, age, e.alive, status, latency)
+
+    def view(self, agent_id: int, now_ns: int | None = None) -> PeerView:
+        """The view of one agent at ``now_ns`` (monotonic ns; default now)."""
+        now_ns = self._clock() if now_ns is None else now_ns
+        with self._lock:
+            e = self._entries.get(agent_id) or _Entry()
+            return self._view(agent_id, e, now_ns, self.stale_after_ns)
+
+    def views(self, now_ns: int | None = None) -> dict[int, PeerView]:
+        """Views of every watched agent and every agent heard from, at ``now_ns``."""
+        now_ns = self._clock() if now_ns is None else now_ns
+        with self._lock:
+            return {
+                i: self._view(i, e, now_ns, self.stale_after_ns)
+                for i, e in self._entries.items()
+                if i != self.own_id
+            }
+
+    def alive_ids(self) -> set[int]:
+        """Agents whose liveliness token is currently present."""
+        with self._lock:
+            return {i for i, e in self._entries.items() if e.alive}
+
+    def counters(self) -> dict[str, int]:
+        """A copy of the counters (names in ``COUNTER_NAMES``)."""
+        with self._lock:
+            return dict(self._counters)
+
+    def relative_positions(
+        self,
+        own_pos_enu: Sequence[float] | np.ndarray,
+        spec_ids: Sequence[int],
+        now_ns: int | None = None,
+        stale_after_ns: int | None = None,
+    ) -> np.ndarray:
+        """Relative positions r_ij = q_j - q_i (ENU m), (N, 3), in the order of ``spec_ids``.
+
+        Row j is NaN when agent ``spec_ids[j]`` is unknown, stale (older than
+        ``stale_after_ns``, default the table's) or lost; the row of ``own_id`` is 0. This is
+        the one place where r_ij is formed from exchanged positions.
+        """
+        now_ns = self._clock() if now_ns is None else now_ns
+        stale = self.stale_after_ns if stale_after_ns is None else int(stale_after_ns)
+        own = np.asarray(own_pos_enu, dtype=float).reshape(3)
+        out = np.full((len(spec_ids), 3), np.nan)
+        with self._lock:
+            for j, aid in enumerate(spec_ids):
+                if aid == self.own_id:
+                    out[j] = 0.0
+                    continue
+                e = self._entries.get(aid)
+                if e is None:
+                    continue
+                v = self._view(aid, e, now_ns, stale)
+                if v.status == PeerStatus.FRESH and v.state is not None:
+                    out[j] = v.state.pos_enu_m - own
+        return out
