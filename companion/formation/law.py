@@ -1,0 +1,397 @@
+"""The formation control law u_i (RECONSTRUCTION E12, section 2), numpy, ENU metres, seconds.
+
+u_i = k_a sum_{j in N_i} f_ij r_ij + k_r sum_{j not in N_i} g_ij r_ij
+      - k_v sum_{s in M, i in s} dV_s/dalpha grad_{q_i} alpha_s - k_d p_i          (E12 [I])
+
+with r_ij = q_j - q_i. Agent i needs only the relative positions of its neighbours, of the
+other members of its volume tuples and of sensed non-neighbours, plus its own velocity.
+
+Log barrier (pitfall 7.1): for r_ij <= c_ij + eps (eps = ``Gains.barrier_epsilon_m``, at least
+1e-6 m) a pair's force is held at its value at r = c + eps, i.e. the maximal repulsion
+k (c + eps - d)/((d - c) eps) along the pair's axis. It never becomes NaN, inf or attractive.
+Coincident agents (r < 1e-12 m) are separated along the fixed unit vector
+:data:`SEPARATION_AXIS`: the lower index is pushed towards -axis, the higher towards +axis.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+
+from .potentials import edge_force_magnitude, repulsion_force_magnitude
+from .spec import VOLUME_POTENTIALS, FormationSpec, Gains
+from .volume import volume_gradients
+
+#: Separation direction for coincident agents (unit vector, ENU), see the module docstring.
+SEPARATION_AXIS = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
+_TINY = 1e-12
+
+
+@dataclass(frozen=True)
+class ControlTerms:
+    """The decomposed acceleration of ONE agent, each (3,) ENU m/s^2 (unsaturated)."""
+
+    edge_attraction: np.ndarray  # neighbour phi terms with r > d (pull together)
+    edge_repulsion: np.ndarray  # neighbour phi terms with r < d (push apart), barrier-saturated
+    nonneighbour_repulsion: np.ndarray  # psi terms (E8)
+    volume: np.ndarray  # signed-volume terms (E9, E10)
+    damping: np.ndarray  # -k_d * p_i
+    total: np.ndarray  # sum of the above
+    min_margin_m: float  # min over sensed agents j of r_ij - c_ij (inf if none)
+    barrier_violation: bool  # some potential-carrying pair at r <= c_ij + barrier_epsilon
+    missing: tuple[int, ...]  # needed indices (neighbours, tuple partners) whose row was NaN
+
+    @property
+    def repulsive(self) -> np.ndarray:
+        """edge_repulsion + nonneighbour_repulsion (kept first by :func:`saturate`)."""
+        return self.edge_repulsion + self.nonneighbour_repulsion
+
+    @property
+    def other(self) -> np.ndarray:
+        """edge_attraction + volume + damping (scaled down first by :func:`saturate`)."""
+        return self.edge_attraction + self.volume + self.damping
+
+
+def volume_slope(err_m3: np.ndarray, gains: Gains) -> np.ndarray:
+    """dV/dalpha at alpha - alpha* = ``err_m3`` for the chosen volume potential.
+
+    "quadratic" (E10 [I]): V = e^2 -> 2 e.  "pseudo_huber" (E10 variant):
+    V = delta^2 (sqrt(1 + (e/delta)^2) - 1) -> e / sqrt(1 + (e/delta)^2), bounded by delta.
+    """
+    if gains.volume_potential == "quadratic":
+        return 2.0 * err_m3
+    if gains.volume_potential == "pseudo_huber":
+        dl = gains.huber_delta_m3
+        return err_m3 / np.sqrt(1.0 + (err_m3 / dl) ** 2)
+    raise ValueError(
+        f"volume_potential {gains.volume_potential!r} unknown; use one of {VOLUME_POTENTIALS}"
+    )
+
+
+def volume_potential_value(err_m3: np.ndarray, gains: Gains) -> np.ndarray:
+    """V(alpha - alpha*) for the chosen volume potential (m^6 for the quadratic)."""
+    if gains.volume_potential == "quadratic":
+        return err_m3**2
+    dl = gains.huber_delta_m3
+    return dl**2 * (np.sqrt(1.0 + (err_m3 / dl) ** 2) - 1.0)
+
+
+# ------------------------------------------------------------ one agent
+@dataclass(frozen=True)
+class _AgentTable:
+    nb: np.ndarray
+    nb_d: np.ndarray
+    nb_c: np.ndarray
+    nb_sign: np.ndarray
+    nn: np.ndarray
+    nn_R: np.ndarray
+    nn_c: np.ndarray
+    nn_sign: np.ndarray
+    tup: np.ndarray  # (K, 4) index tuples containing i
+    slot: np.ndarray  # (K,) position of i in each
+    alpha: np.ndarray  # (K,) alpha*
+    others: np.ndarray
+    others_c: np.ndarray
+
+
+_agent_cache: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _agent_table(spec: FormationSpec, i: int) -> _AgentTable:
+    per = _agent_cache.get(spec)
+    if per is None:
+        per = {}
+        _agent_cache[spec] = per
+    t = per.get(i)
+    if t is None:
+        c = spec.collision_distance_m[i]
+        nb = spec.neighbours(i)
+        others = np.array([j for j in range(spec.n) if j != i], int)
+        nn = np.array(
+            [j for j in others if not spec.is_edge[i, j] and spec.repulsion_range_m[i, j] > c[j]],
+            int,
+        )
+        ts = spec.tuples_of(i)
+        tup = spec.volumes[ts].reshape(-1, 4)
+        t = _AgentTable(
+            nb=nb,
+            nb_d=spec.desired_distance_m[i, nb],
+            nb_c=c[nb],
+            nb_sign=np.where(nb > i, 1.0, -1.0),
+            nn=nn,
+            nn_R=spec.repulsion_range_m[i, nn] if len(nn) else np.zeros(0),
+            nn_c=c[nn] if len(nn) else np.zeros(0),
+            nn_sign=np.where(nn > i, 1.0, -1.0),
+            tup=tup,
+            slot=np.argmax(tup == i, axis=1) if len(tup) else np.zeros(0, int),
+            alpha=spec.volumes_m3[ts],
+            others=others,
+            others_c=c[others],
+        )
+        per[i] = t
+    return t
+
+
+def _units(rel: np.ndarray, r: np.ndarray, sign: np.ndarray) -> np.ndarray:
+    """rel / r, or sign * SEPARATION_AXIS where r < 1e-12 (coincident agents)."""
+    safe = np.where(r > _TINY, r, 1.0)
+    u = rel / safe[..., None]
+    return np.where((r > _TINY)[..., None], u, sign[..., None] * SEPARATION_AXIS)
+
+
+def agent_control(
+    spec: FormationSpec,
+    gains: Gains,
+    i: int,
+    rel_pos_m: np.ndarray,
+    velocity_mps: np.ndarray,
+) -> ControlTerms:
+    """What agent index ``i`` computes (E12): its decomposed acceleration command, ENU m/s^2.
+
+    ``rel_pos_m``: (N, 3), row j = q_j - q_i in ENU metres as agent i senses it; NaN rows are
+    unknown/stale (their terms are skipped and, if agent i needs them, listed in ``missing``);
+    row i is ignored. Non-neighbours are repelled when r_ij < R_ij (E8). ``velocity_mps``: the
+    agent's own ENU velocity. Uses nothing else.
+    """
+    t = _agent_table(spec, i)
+    rel = np.array(rel_pos_m, dtype=float)
+    rel[i] = 0.0
+    known = np.isfinite(rel).all(axis=1)
+    eps = gains.barrier_epsilon_m
+    missing: set[int] = set()
+    violation = False
+
+    att = np.zeros(3)
+    rep = np.zeros(3)
+    if len(t.nb):
+        k = known[t.nb]
+        missing.update(t.nb[~k].tolist())
+        x = rel[t.nb[k]]
+        r = np.linalg.norm(x, axis=1)
+        d, c = t.nb_d[k], t.nb_c[k]
+        mag = gains.k_a * edge_force_magnitude(r, d, c, eps)
+        f = mag[:, None] * _units(x, r, t.nb_sign[k])
+        att = f[mag > 0].sum(axis=0)
+        rep = f[mag < 0].sum(axis=0)
+        violation = bool(np.any(r <= c + eps))
+
+    nnr = np.zeros(3)
+    if len(t.nn) and gains.k_r != 0.0:
+        k = known[t.nn]
+        x = rel[t.nn[k]]
+        r = np.linalg.norm(x, axis=1)
+        c = t.nn_c[k]
+        mag = gains.k_r * repulsion_force_magnitude(r, t.nn_R[k], c, eps)
+        nnr = (mag[:, None] * _units(x, r, t.nn_sign[k])).sum(axis=0)
+        violation = violation or bool(np.any(r <= c + eps))
+
+    vol = np.zeros(3)
+    if len(t.tup):
+        ok = known[t.tup].all(axis=1)
+        for row in t.tup[~ok]:
+            missing.update(int(v) for v in row if not known[v])
+        if gains.k_v != 0.0 and ok.any():
+            tup, slot = t.tup[ok], t.slot[ok]
+            X = rel[tup]  # (K, 4, 3)
+            g = volume_gradients(X[:, 0], X[:, 1], X[:, 2], X[:, 3])
+            a_now = np.einsum(
+                "kc,kc->k", X[:, 1] - X[:, 0], np.cross(X[:, 2] - X[:, 0], X[:, 3] - X[:, 0])
+            ) / 6.0
+            gi = np.stack(g, axis=1)[np.arange(len(slot)), slot]  # (K, 3)
+            vol = -(gains.k_v * volume_slope(a_now - t.alpha[ok], gains))[:, None] * gi
+            vol = vol.sum(axis=0)
+
+    damp = -gains.k_d * np.asarray(velocity_mps, dtype=float)
+    kk = known[t.others]
+    if kk.any():
+        margin = float((np.linalg.norm(rel[t.others[kk]], axis=1) - t.others_c[kk]).min())
+    else:
+        margin = float("inf")
+    total = att + rep + nnr + vol + damp
+    return ControlTerms(
+        edge_attraction=att,
+        edge_repulsion=rep,
+        nonneighbour_repulsion=nnr,
+        volume=vol,
+        damping=damp,
+        total=total,
+        min_margin_m=margin,
+        barrier_violation=violation,
+        missing=tuple(sorted(missing)),
+    )
+
+
+# ------------------------------------------------------------ saturation
+def saturate_parts(
+    repulsive: np.ndarray, other: np.ndarray, max_accel_mps2: float
+) -> np.ndarray:
+    """Priority saturation of (..., 3) accelerations, vectorised (see :func:`saturate`).
+
+    If |repulsive| >= max: repulsive scaled to max (direction kept). Else repulsive +
+    s * other with the largest s in [0, 1] such that the norm is <= max.
+    """
+    rep = np.asarray(repulsive, float)
+    oth = np.asarray(other, float)
+    amax = float(max_accel_mps2)
+    nr2 = np.einsum("...k,...k->...", rep, rep)
+    no2 = np.einsum("...k,...k->...", oth, oth)
+    ro = np.einsum("...k,...k->...", rep, oth)
+    nr = np.sqrt(nr2)
+    # largest s >= 0 with |rep + s oth|^2 = amax^2 (rep inside the ball so a root exists)
+    disc = np.maximum(ro**2 - no2 * (nr2 - amax**2), 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(no2 > 0, (-ro + np.sqrt(disc)) / no2, 1.0)
+    s = np.clip(s, 0.0, 1.0)
+    inside = rep + s[..., None] * oth
+    scale = np.where(nr > amax, amax / np.where(nr > 0, nr, 1.0), 1.0)
+    return np.where((nr >= amax)[..., None], rep * scale[..., None], inside)
+
+
+def saturate(terms: ControlTerms, max_accel_mps2: float) -> np.ndarray:
+    """Priority saturation of one agent's command to |u| <= max_accel_mps2 (ENU m/s^2).
+
+    The repulsive parts (edge_repulsion + nonneighbour_repulsion) are kept first, clipped to
+    the limit only if they alone exceed it; attraction + volume + damping are scaled down by a
+    common factor to fit in what is left. The repulsion is never scaled down to make room for
+    the other terms (plain norm clipping would, RECONSTRUCTION 5.4).
+    """
+    return saturate_parts(terms.repulsive, terms.other, max_accel_mps2)
+
+
+def clip_norm(u: np.ndarray, max_accel_mps2: float) -> np.ndarray:
+    """Plain saturation: scale (..., 3) vectors with norm > max down to max (for comparison)."""
+    u = np.asarray(u, float)
+    n = np.linalg.norm(u, axis=-1, keepdims=True)
+    return u * np.minimum(1.0, max_accel_mps2 / np.where(n > 0, n, 1.0))
+
+
+# ------------------------------------------------------------ all agents, many runs
+@dataclass(frozen=True)
+class _BatchTable:
+    ei: np.ndarray
+    ej: np.ndarray
+    ed: np.ndarray
+    ec: np.ndarray
+    B_e: np.ndarray  # (N, E)
+    ni: np.ndarray
+    nj: np.ndarray
+    nR: np.ndarray
+    nc: np.ndarray
+    B_n: np.ndarray  # (N, P)
+    tup: np.ndarray  # (L, 4)
+    alpha: np.ndarray
+    B_v: np.ndarray  # (N, 4L)
+
+
+_batch_cache: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _incidence(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    B = np.zeros((n, len(i)))
+    B[i, np.arange(len(i))] = 1.0
+    B[j, np.arange(len(i))] = -1.0
+    return B
+
+
+def _batch_table(spec: FormationSpec) -> _BatchTable:
+    t = _batch_cache.get(spec)
+    if t is None:
+        n = spec.n
+        C = spec.collision_distance_m
+        ei, ej = spec.edges[:, 0], spec.edges[:, 1]
+        pr = spec.pairs
+        sel = np.array(
+            [not spec.is_edge[a, b] and spec.repulsion_range_m[a, b] > C[a, b] for a, b in pr],
+            bool,
+        ).reshape(-1)
+        pn = pr[sel].reshape(-1, 2)
+        ni, nj = pn[:, 0], pn[:, 1]
+        tup = spec.volumes
+        L = len(tup)
+        B_v = np.zeros((n, 4 * L))
+        for v in range(4):
+            B_v[tup[:, v], v * L + np.arange(L)] = 1.0
+        t = _BatchTable(
+            ei=ei, ej=ej, ed=spec.distances_m, ec=C[ei, ej], B_e=_incidence(n, ei, ej),
+            ni=ni, nj=nj, nR=spec.repulsion_range_m[ni, nj], nc=C[ni, nj],
+            B_n=_incidence(n, ni, nj),
+            tup=tup, alpha=spec.volumes_m3, B_v=B_v,
+        )
+        _batch_cache[spec] = t
+    return t
+
+
+def _scatter(B: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(N, K) @ (..., K, 3) -> (..., N, 3)."""
+    return np.moveaxis(np.tensordot(B, F, axes=([1], [-2])), 0, -2)
+
+
+def all_control_parts(
+    spec: FormationSpec, gains: Gains, q: np.ndarray, p: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(repulsive, other) accelerations of every agent, each (..., N, 3) ENU m/s^2.
+
+    repulsive = edge repulsion + non-neighbour repulsion, other = edge attraction + volume +
+    damping; their sum is :func:`all_controls`. ``q``, ``p``: (..., N, 3) positions (m) and
+    velocities (m/s); the leading axes (e.g. runs) broadcast. Same barrier rule as
+    :func:`agent_control`.
+    """
+    t = _batch_table(spec)
+    q = np.asarray(q, float)
+    eps = gains.barrier_epsilon_m
+    shape = q.shape
+    rep = np.zeros(shape)
+    oth = -gains.k_d * np.asarray(p, float)
+    if len(t.ei):
+        x = q[..., t.ej, :] - q[..., t.ei, :]
+        r = np.sqrt(np.einsum("...k,...k->...", x, x))
+        mag = gains.k_a * edge_force_magnitude(r, t.ed, t.ec, eps)
+        F = mag[..., None] * _units(x, r, np.ones_like(r))
+        neg = (mag < 0)[..., None]
+        rep = rep + _scatter(t.B_e, np.where(neg, F, 0.0))
+        oth = oth + _scatter(t.B_e, np.where(neg, 0.0, F))
+    if len(t.ni) and gains.k_r != 0.0:
+        x = q[..., t.nj, :] - q[..., t.ni, :]
+        r = np.sqrt(np.einsum("...k,...k->...", x, x))
+        mag = gains.k_r * repulsion_force_magnitude(r, t.nR, t.nc, eps)
+        rep = rep + _scatter(t.B_n, mag[..., None] * _units(x, r, np.ones_like(r)))
+    if len(t.tup) and gains.k_v != 0.0:
+        qa, qb, qc, qm = (q[..., t.tup[:, v], :] for v in range(4))
+        g = volume_gradients(qa, qb, qc, qm)
+        a_now = np.einsum("...k,...k->...", qb - qa, np.cross(qc - qa, qm - qa)) / 6.0
+        w = -gains.k_v * volume_slope(a_now - t.alpha, gains)
+        G = np.concatenate([w[..., None] * gv for gv in g], axis=-2)
+        oth = oth + _scatter(t.B_v, G)
+    return rep, oth
+
+
+def all_controls(spec: FormationSpec, gains: Gains, q: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """u for every agent (E12), (..., N, 3) ENU m/s^2, from q, p (..., N, 3) (m, m/s).
+
+    Vectorised over agents and any leading axes (runs); equals :func:`agent_control` applied
+    to each agent with exact relative positions (unsaturated ``total``).
+    """
+    rep, oth = all_control_parts(spec, gains, q, p)
+    return rep + oth
+
+
+def potential(spec: FormationSpec, gains: Gains, q: np.ndarray) -> np.ndarray:
+    """Total potential P(q) of E11, (...) from q (..., N, 3); +inf if a potential pair r <= c."""
+    from .potentials import phi, psi
+
+    t = _batch_table(spec)
+    q = np.asarray(q, float)
+    P = np.zeros(q.shape[:-2])
+    if len(t.ei):
+        r = np.linalg.norm(q[..., t.ej, :] - q[..., t.ei, :], axis=-1)
+        P = P + gains.k_a * phi(r, t.ed, t.ec).sum(axis=-1)
+    if len(t.ni):
+        r = np.linalg.norm(q[..., t.nj, :] - q[..., t.ni, :], axis=-1)
+        P = P + gains.k_r * psi(r, t.nR, t.nc).sum(axis=-1)
+    if len(t.tup):
+        qa, qb, qc, qm = (q[..., t.tup[:, v], :] for v in range(4))
+        a_now = np.einsum("...k,...k->...", qb - qa, np.cross(qc - qa, qm - qa)) / 6.0
+        P = P + gains.k_v * volume_potential_value(a_now - t.alpha, gains).sum(axis=-1)
+    return P
