@@ -540,7 +540,7 @@ def plot_report(run: RunData, out_dir: Path, title: str = "") -> list[Path]:
     # 3-D trajectories with the final formation.
     fig = plt.figure(figsize=(7, 6))
     ax = fig.add_subplot(projection="3d")
-    for a, log in enumerate(run.logs):
+    for log in run.logs:
         if len(log.t):
             ax.plot(log.pos[:, 0], log.pos[:, 1], log.pos[:, 2], lw=1, label=f"agent {log.agent}")
             ax.scatter(*log.pos[0], marker="o", s=15)

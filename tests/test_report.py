@@ -26,8 +26,12 @@ from sim_bridge.report import (
 D = 2.0
 # Regular tetrahedron, edge 2 m, right-handed order 1,2,3,4 (4 above the 1-2-3 plane): alpha > 0.
 TETRA = np.array(
-    [[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [1.0, math.sqrt(3.0), 0.0],
-     [1.0, 1.0 / math.sqrt(3.0), 2.0 * math.sqrt(2.0 / 3.0)]]
+    [
+        [0.0, 0.0, 0.0],
+        [2.0, 0.0, 0.0],
+        [1.0, math.sqrt(3.0), 0.0],
+        [1.0, 1.0 / math.sqrt(3.0), 2.0 * math.sqrt(2.0 / 3.0)],
+    ]
 )
 ALPHA = D**3 / (6.0 * math.sqrt(2.0))  # 0.9428 m^3
 
@@ -127,38 +131,103 @@ def write_synthetic_run(
     tf = np.arange(0.0, 20.0, 0.02)
     qf = converging_positions(tf, start, target + [0.0, 0.0, 1.0], tau=1.5)
     for a, agent in enumerate((1, 2, 3, 4)):
-        lines = [{"t": t0, "type": "start", "agent": agent, "mission": "synthetic", "index": a,
-                  "rate_hz": 50.0, "mavlink": "udpin://127.0.0.1:1", "pid": 1}]
+        lines = [
+            {
+                "t": t0,
+                "type": "start",
+                "agent": agent,
+                "mission": "synthetic",
+                "index": a,
+                "rate_hz": 50.0,
+                "mavlink": "udpin://127.0.0.1:1",
+                "pid": 1,
+            }
+        ]
         for k in range(20):  # climbing from the ground below the start
             p = start[a] * np.array([1.0, 1.0, k / 20.0])
-            lines.append({"t": t0 + 0.1 * k, "type": "state", "phase": "TAKEOFF",
-                          "pos": p.tolist(), "vel": [0, 0, 0], "u": None, "min_margin_m": None,
-                          "nbr_age_ms": {}, "period_ms": 100.0, "compute_ms": 0.1})
-        lines.append({"t": t0 + 2.0, "type": "event", "event": "phase",
-                      "detail": "READY -> FORMATION", "phase": "FORMATION"})
+            lines.append(
+                {
+                    "t": t0 + 0.1 * k,
+                    "type": "state",
+                    "phase": "TAKEOFF",
+                    "pos": p.tolist(),
+                    "vel": [0, 0, 0],
+                    "u": None,
+                    "min_margin_m": None,
+                    "nbr_age_ms": {},
+                    "period_ms": 100.0,
+                    "compute_ms": 0.1,
+                }
+            )
+        lines.append(
+            {
+                "t": t0 + 2.0,
+                "type": "event",
+                "event": "phase",
+                "detail": "READY -> FORMATION",
+                "phase": "FORMATION",
+            }
+        )
         for k, tk in enumerate(tf):
             phase = "FORMATION" if tk < 15.0 else "HOLD"
-            lines.append({"t": t0 + 2.0 + tk, "type": "state", "phase": phase,
-                          "pos": qf[k, a].tolist(), "vel": [0, 0, 0], "u": [0.1, 0.0, 0.0],
-                          "min_margin_m": 1.0,
-                          "nbr_age_ms": {str(o): 10.0 + (k % 10) for o in (1, 2, 3, 4)
-                                         if o != agent},
-                          "period_ms": 20.0, "compute_ms": 0.2})
+            lines.append(
+                {
+                    "t": t0 + 2.0 + tk,
+                    "type": "state",
+                    "phase": phase,
+                    "pos": qf[k, a].tolist(),
+                    "vel": [0, 0, 0],
+                    "u": [0.1, 0.0, 0.0],
+                    "min_margin_m": 1.0,
+                    "nbr_age_ms": {str(o): 10.0 + (k % 10) for o in (1, 2, 3, 4) if o != agent},
+                    "period_ms": 20.0,
+                    "compute_ms": 0.2,
+                }
+            )
         for k in range(30):
             p = qf[-1, a] * np.array([1.0, 1.0, 1.0 - k / 30.0])
-            lines.append({"t": t0 + 22.0 + 0.1 * k, "type": "state", "phase": "LAND",
-                          "pos": p.tolist(), "vel": [0, 0, 0], "u": None, "min_margin_m": None,
-                          "nbr_age_ms": {}, "period_ms": 100.0, "compute_ms": 0.1})
-        lines.append({"t": t0 + 25.0, "type": "state", "phase": last_phase,
-                      "pos": (qf[-1, a] * [1.0, 1.0, 0.0]).tolist(), "vel": [0, 0, 0],
-                      "u": None, "min_margin_m": None, "nbr_age_ms": {}, "period_ms": 100.0,
-                      "compute_ms": 0.1})
+            lines.append(
+                {
+                    "t": t0 + 22.0 + 0.1 * k,
+                    "type": "state",
+                    "phase": "LAND",
+                    "pos": p.tolist(),
+                    "vel": [0, 0, 0],
+                    "u": None,
+                    "min_margin_m": None,
+                    "nbr_age_ms": {},
+                    "period_ms": 100.0,
+                    "compute_ms": 0.1,
+                }
+            )
+        lines.append(
+            {
+                "t": t0 + 25.0,
+                "type": "state",
+                "phase": last_phase,
+                "pos": (qf[-1, a] * [1.0, 1.0, 0.0]).tolist(),
+                "vel": [0, 0, 0],
+                "u": None,
+                "min_margin_m": None,
+                "nbr_age_ms": {},
+                "period_ms": 100.0,
+                "compute_ms": 0.1,
+            }
+        )
         if not drop_summary:
-            lines.append({"t": t0 + 25.1, "type": "summary", "ok": last_phase == "LANDED",
-                          "reason": "mission completed" if last_phase == "LANDED" else "timeout",
-                          "setpoints_sent": 1000, "control_rate_hz": 49.9,
-                          "neighbour_age_ms_p50": 14.0, "neighbour_age_ms_p99": 19.0,
-                          "events": {"phase": 1}})
+            lines.append(
+                {
+                    "t": t0 + 25.1,
+                    "type": "summary",
+                    "ok": last_phase == "LANDED",
+                    "reason": "mission completed" if last_phase == "LANDED" else "timeout",
+                    "setpoints_sent": 1000,
+                    "control_rate_hz": 49.9,
+                    "neighbour_age_ms_p50": 14.0,
+                    "neighbour_age_ms_p99": 19.0,
+                    "events": {"phase": 1},
+                }
+            )
         text = "\n".join(json.dumps(x) for x in lines) + "\n"
         if agent == truncate_agent:
             text += '{"t": 1700000030.0, "type": "state", "pha'  # killed mid-line
@@ -170,8 +239,9 @@ def test_report_of_a_good_synthetic_flight(tmp_path: Path) -> None:
     g = tetra_geometry()
     run = load_run(tmp_path, g)
     assert run.window == pytest.approx((1_700_000_002.0, 1_700_000_021.98))
-    rep = build_report(run, mission="synthetic", autopilot="px4",
-                       exit_codes={1: 0, 2: 0, 3: 0, 4: 0})
+    rep = build_report(
+        run, mission="synthetic", autopilot="px4", exit_codes={1: 0, 2: 0, 3: 0, 4: 0}
+    )
     assert rep["success"], rep["reason"]
     assert rep["converged"] and rep["volume_signs_ok"] and rep["landed_disarmed"]
     assert 2.0 < rep["convergence_time_s"] < 15.0
@@ -188,8 +258,12 @@ def test_report_of_a_good_synthetic_flight(tmp_path: Path) -> None:
 
 def test_report_without_summaries_falls_back_to_the_state_lines(tmp_path: Path) -> None:
     write_synthetic_run(tmp_path, TETRA, drop_summary=True)
-    rep = build_report(load_run(tmp_path, tetra_geometry()), mission="s", autopilot="px4",
-                       exit_codes={1: 0, 2: 0, 3: None, 4: 0})
+    rep = build_report(
+        load_run(tmp_path, tetra_geometry()),
+        mission="s",
+        autopilot="px4",
+        exit_codes={1: 0, 2: 0, 3: None, 4: 0},
+    )
     a1 = rep["per_agent"]["1"]
     assert a1["control_rate_hz"] == pytest.approx(50.0, rel=0.01)
     assert a1["setpoints_sent"] == 1000
@@ -202,21 +276,33 @@ def test_report_without_summaries_falls_back_to_the_state_lines(tmp_path: Path) 
 def test_report_of_bad_flights(tmp_path: Path) -> None:
     mirror = TETRA * np.array([1.0, 1.0, -1.0])
     write_synthetic_run(tmp_path, mirror)
-    rep = build_report(load_run(tmp_path, tetra_geometry()), mission="s", autopilot="px4",
-                       exit_codes={1: 0, 2: 0, 3: 0, 4: 0})
+    rep = build_report(
+        load_run(tmp_path, tetra_geometry()),
+        mission="s",
+        autopilot="px4",
+        exit_codes={1: 0, 2: 0, 3: 0, 4: 0},
+    )
     assert not rep["success"] and not rep["converged"] and not rep["volume_signs_ok"]
     assert "did not converge" in rep["reason"]
 
     # Robots of diameter 2.5 m on a 2 m tetrahedron: pairs overlap -> collision reported.
-    rep = build_report(load_run(tmp_path, tetra_geometry(diameter=2.5)), mission="s",
-                       autopilot="px4", exit_codes={1: 0, 2: 0, 3: 0, 4: 0})
+    rep = build_report(
+        load_run(tmp_path, tetra_geometry(diameter=2.5)),
+        mission="s",
+        autopilot="px4",
+        exit_codes={1: 0, 2: 0, 3: 0, 4: 0},
+    )
     assert rep["collision"] and rep["min_margin_m"] < 0 and not rep["success"]
 
     # Missing logs: no data, never reached the formation, still a report.
     empty = tmp_path / "empty"
     empty.mkdir()
-    rep = build_report(load_run(empty, tetra_geometry()), mission="s", autopilot="px4",
-                       exit_codes={1: 2, 2: None, 3: None, 4: None})
+    rep = build_report(
+        load_run(empty, tetra_geometry()),
+        mission="s",
+        autopilot="px4",
+        exit_codes={1: 2, 2: None, 3: None, 4: None},
+    )
     assert not rep["success"] and rep["min_margin_m"] is None and not rep["landed_disarmed"]
     assert rep["reason"].startswith("agent 1: companion exited 2")
 
