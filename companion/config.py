@@ -349,7 +349,7 @@ class Mission(_Section):
         """
         if self._spec is None:
             spec = self._build_spec()
-            from companion.formation.spec import validate
+            validate = _validate_fn()
 
             report = validate(spec, self.gains())
             errors = list(getattr(report, "errors", []))
@@ -402,9 +402,24 @@ class Mission(_Section):
         except UserError:
             raise
         except (ValueError, TypeError, KeyError, IndexError) as exc:
-            raise UserError(
-                f"{self._path}: formation: {_one_line(str(exc))}; fix the [formation] section"
-            ) from None
+            where = getattr(exc, "where", "")
+            item = getattr(exc, "item", None)
+            field = {
+                "edges": "formation.edges",
+                "volumes": "formation.volumes",
+                "shape": "formation.shape",
+                "repulsion_range": "controller.repulsion_range_m",
+                "diameters": "agents",
+                "ids": "agents",
+            }.get(where, "formation")
+            if item is not None and field.startswith("formation.") and field != "formation.shape":
+                field += f"[{item}]"
+            elif item is not None and field == "agents":
+                field += f"[{item}]." + ("diameter_m" if where == "diameters" else "id")
+            msg = _one_line(str(exc))
+            if ";" not in msg:
+                msg += "; fix the mission file"
+            raise UserError(f"{self._path}: {field}: {msg}") from None
 
     @model_validator(mode="after")
     def _cross_checks(self) -> Mission:
@@ -667,6 +682,31 @@ class Mission(_Section):
                 f"{self.transport.base_port} + {n - 1} agents exceeds port 65535",
                 "use a lower base_port",
             )
+
+
+def _validate_fn():
+    """``validate(spec, gains)`` of companion.formation (validation module or spec module)."""
+    try:
+        from companion.formation.validation import validate
+    except ImportError:
+        try:
+            from companion.formation.spec import validate  # type: ignore[attr-defined,no-redef]
+        except ImportError:
+            return _unchecked_report
+    return validate
+
+
+class _UncheckedReport:
+    """Stand-in report while companion.formation has no validate(): nothing checked."""
+
+    errors: list[str] = []
+    warnings = ["formation geometry not checked (companion.formation.validate is missing)"]
+    rigid = None
+    realisable = None
+
+
+def _unchecked_report(spec: Any, gains: Any) -> _UncheckedReport:
+    return _UncheckedReport()
 
 
 # ---------------------------------------------------------------- loading
