@@ -70,15 +70,38 @@ class Airframe:
         self.nonfinite_commands = 0
         """number of step() calls whose command had a NaN/inf component"""
 
+    def reset(
+        self, position_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0), yaw_rad: float = 0.0
+    ) -> None:
+        """Put the vehicle at rest and level at ``position_enu_m`` (ENU m from home) heading
+        ``yaw_rad``; on the ground if z <= 0, else hovering (the next step with hover thrust
+        keeps it there). Clears the response model's state."""
+        x, y, z = (float(c) for c in position_enu_m)
+        z = max(0.0, z)
+        self._s = hover_state(x, y, z, yaw_rad)
+        self._yaw_ref = self._yaw_cmd = yaw_rad
+        self._on_ground = z <= 0.0
+        self._thrust = 0.0 if self._on_ground else self._weight
+        self._torque = (0.0, 0.0, 0.0)
+        self._flags = 0
+        self._response.reset()
+
     # ------------------------------------------------------------------ stepping
     def step(
-        self, dt_s: float, accel_cmd_enu_mps2: np.ndarray, yaw_cmd_rad: float, motors_on: bool
+        self,
+        dt_s: float,
+        accel_cmd_enu_mps2: np.ndarray,
+        yaw_cmd_rad: float,
+        motors_on: bool,
+        shaped: bool = True,
     ) -> None:
         """Advance by ``dt_s`` seconds under a constant command.
 
         ``accel_cmd_enu_mps2``: kinematic acceleration (ENU m/s^2, 0 = hover, any 3-sequence);
         ``yaw_cmd_rad``: heading command (ENU, from east, CCW; slewed at max_yaw_rate_radps);
-        ``motors_on``: False = disarmed, zero thrust and torque.
+        ``motors_on``: False = disarmed, zero thrust and torque; ``shaped``: False bypasses the
+        response model's lag and limits (for the autopilot's own position/velocity loops;
+        the realistic response's drag still acts).
         """
         if not dt_s > 0.0:
             return
@@ -116,7 +139,11 @@ class Airframe:
             elif err < -max_yaw_step:
                 err = -max_yaw_step
             self._yaw_ref += err
-            bx, by, bz = resp.shape(ax, ay, az, h)
+            if shaped:
+                bx, by, bz = resp.shape(ax, ay, az, h)
+            else:
+                bx, by, bz = ax, ay, az
+                resp.track(ax, ay, az)
             if motors_on:
                 thrust, tx, ty, tz, f = lin.evaluate(s, bx, by, bz, self._yaw_ref, err / h)
                 flags |= f

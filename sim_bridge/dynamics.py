@@ -200,9 +200,7 @@ def euler_rates_matrix(phi: float, theta: float) -> np.ndarray:
     """W(eta) of Q2: (3, 3), body rates (p, q, r) -> Euler angle rates (phi', theta', psi')."""
     cph, sph = math.cos(phi), math.sin(phi)
     cth, tth = math.cos(theta), math.tan(theta)
-    return np.array(
-        [[1.0, sph * tth, cph * tth], [0.0, cph, -sph], [0.0, sph / cth, cph / cth]]
-    )
+    return np.array([[1.0, sph * tth, cph * tth], [0.0, cph, -sph], [0.0, sph / cth, cph / cth]])
 
 
 def derivatives_reference(

@@ -84,7 +84,18 @@ class Linearization:
     """The Q4-Q7 controller with its constants unpacked into floats (hot path)."""
 
     __slots__ = (
-        "params", "m", "g", "ix", "iy", "iz", "kp", "kd", "t_min", "t_max", "tau_rp", "tau_yaw",
+        "params",
+        "m",
+        "g",
+        "ix",
+        "iy",
+        "iz",
+        "kp",
+        "kd",
+        "t_min",
+        "t_max",
+        "tau_rp",
+        "tau_yaw",
     )
 
     def __init__(self, params: QuadParams) -> None:

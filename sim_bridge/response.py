@@ -19,11 +19,17 @@ linearization, is (per RK4 substep, ENU):
 
 The defaults below were calibrated on that probe with this emulator (``tests/
 test_sim_dynamics.py::test_realistic_probe_matches_px4`` asserts the result):
-vN = 1.19 m/s after +1 m/s^2 for 3 s (PX4: 1.20) and -0.82 m/s after -1 m/s^2 for 3 s
-(PX4: -0.84). The limits are PX4's defaults (MPC_TILTMAX_AIR 45 deg, MPC_ACC_HOR_MAX 5,
-MPC_ACC_UP_MAX 4, MPC_ACC_DOWN_MAX 3 m/s^2, MPC_JERK_AUTO 4 m/s^3); they do not engage on the
-1 m/s^2 probe except the jerk limit briefly. Drag and lag together give a terminal speed of
-a / drag_per_s (e.g. 2.9 m/s for 2 m/s^2).
+vN = 1.21 m/s after +1 m/s^2 for 3 s (PX4: 1.20) and -0.83 m/s after -1 m/s^2 for 3 s
+(PX4: -0.84); a grid search over lag_s in 0.3..1.0 s and drag_per_s in 0.3..1.0 1/s put the
+best fit of both figures at (0.6 s, 0.6 1/s). The limits are PX4's defaults
+(MPC_TILTMAX_AIR 45 deg, MPC_ACC_HOR_MAX 5, MPC_ACC_UP_MAX 4, MPC_ACC_DOWN_MAX 3 m/s^2,
+MPC_JERK_AUTO 4 m/s^3); none of them engages on the 1 m/s^2 probe (the lag alone keeps the
+jerk below 3.4 m/s^3 there). The drag gives a terminal speed of a / drag_per_s (e.g. 3.3 m/s
+for 2 m/s^2).
+
+The autopilot's own position/velocity loops (takeoff, hold, land) may bypass the lag and the
+limits (``Airframe.step(..., shaped=False)``: drag still acts, being physical); the lag then
+tracks the command, so switching back is bumpless.
 """
 
 from __future__ import annotations
@@ -47,6 +53,9 @@ class ResponseModel(Protocol):
     def shape(self, ax: float, ay: float, az: float, h: float) -> tuple[float, float, float]:
         """Acceleration [ENU m/s^2] to feed the linearization for this substep of ``h`` s."""
 
+    def track(self, ax: float, ay: float, az: float) -> None:
+        """Set the internal state to a command passed through unshaped (bumpless switch)."""
+
 
 class IdealResponse:
     """The paper's linearization: the command passes straight through, no drag."""
@@ -55,6 +64,9 @@ class IdealResponse:
 
     def reset(self) -> None:
         """Nothing to forget."""
+
+    def track(self, ax: float, ay: float, az: float) -> None:
+        """Nothing to track."""
 
     def shape(self, ax: float, ay: float, az: float, h: float) -> tuple[float, float, float]:
         """Return the command unchanged."""
@@ -65,9 +77,9 @@ class IdealResponse:
 class RealisticConstants:
     """Constants of the PX4-like response (see the module docstring for the calibration)."""
 
-    lag_s: float = 0.60
+    lag_s: float = 0.6
     """time constant of the first-order lag on the commanded acceleration"""
-    drag_per_s: float = 0.70
+    drag_per_s: float = 0.6
     """linear drag coefficient (SIH-like airframe drag), acceleration -drag_per_s * v"""
     max_tilt_rad: float = math.radians(45.0)
     """horizontal acceleration limit g tan(max_tilt_rad) (PX4 MPC_TILTMAX_AIR)"""
@@ -97,6 +109,10 @@ class RealisticResponse:
     def reset(self) -> None:
         """Zero the lagged acceleration."""
         self.fx = self.fy = self.fz = 0.0
+
+    def track(self, ax: float, ay: float, az: float) -> None:
+        """Make the lagged acceleration equal to ``(ax, ay, az)`` [ENU m/s^2]."""
+        self.fx, self.fy, self.fz = ax, ay, az
 
     def shape(self, ax: float, ay: float, az: float, h: float) -> tuple[float, float, float]:
         """Limit, lag and jerk-limit the command over one substep of ``h`` seconds."""
