@@ -368,7 +368,10 @@ class MavsdkLink:
         )
 
     def fault(self) -> str | None:
-        """None if healthy, else ``"link_lost: ..."`` or ``"offboard_lost: ..."``."""
+        """None if healthy, else ``"link_lost: ..."`` or ``"offboard_lost: ..."``.
+
+        Link loss clears itself when telemetry returns; offboard loss is latched until the
+        agent calls ``hold()``, ``land()`` or ``start_offboard()``."""
         if self._system is None:
             return None
         silence = (time.monotonic_ns() - self._last_rx_ns) * 1e-9
@@ -517,6 +520,7 @@ class MavsdkLink:
         was = self._offboard_active
         with self._lock:
             self._offboard_active = False
+            self._offboard_lost = None
             self._accel_sent_ns = 0
         if was:
             self._send_velocity(np.zeros(3))
@@ -533,6 +537,7 @@ class MavsdkLink:
             self._send_velocity(np.zeros(3))
         with self._lock:
             self._offboard_active = False
+            self._offboard_lost = None
             self._accel_sent_ns = 0
         await self._call("land: refused by the autopilot", self._action.land)
 
