@@ -1,0 +1,86 @@
+"""`sim-bridge fly MISSION`: N emulated vehicles + N companions, live progress, report."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from companion.errors import UserError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``fly`` sub-command."""
+    p = subparsers.add_parser(
+        "fly",
+        help="fly a mission in multi-process SITL (emulated vehicles + companions) and report",
+        description=(
+            "Start one emulated vehicle and one companion per agent of MISSION, show live "
+            "progress, stop everything at the end (success, failure, timeout, Ctrl-C) and write "
+            "report.json, plots and every process's log to the run directory. Exit status 0 "
+            "only if the mission succeeded (converged, right volume signs, no collision, every "
+            "agent landed and disarmed)."
+        ),
+    )
+    p.add_argument("mission", type=Path, help="mission file (TOML)")
+    p.add_argument(
+        "--out", type=Path, default=None, metavar="DIR",
+        help="run directory (default: a fresh folder runs/<mission>-<time>)",
+    )  # fmt: skip
+    p.add_argument(
+        "--autopilot", choices=("px4", "ardupilot"), default=None,
+        help="emulated autopilot flavour (default: the mission's [vehicle] autopilot)",
+    )  # fmt: skip
+    p.add_argument(
+        "--response", choices=("ideal", "realistic"), default=None,
+        help="emulated vehicle response (default: the mission's [vehicle] response)",
+    )  # fmt: skip
+    p.add_argument(
+        "--timeout", type=float, default=None, metavar="S",
+        help="bound on the whole run in seconds (default: the mission's phase timeouts, "
+        "formation duration and hold, plus 30 s)",
+    )  # fmt: skip
+    p.add_argument(
+        "--instance-base", type=int, default=0, metavar="B",
+        help="emulator instance of the first agent (agent index i uses instance B+i, MAVLink "
+        "port 14540+B+i); default 0",
+    )  # fmt: skip
+    p.add_argument(
+        "--zenoh-base-port", type=int, default=None, metavar="P",
+        help="Zenoh listen port of the first agent, passed to the companions (default: the "
+        "mission's [transport] base_port)",
+    )  # fmt: skip
+    p.add_argument(
+        "--vehicles-in-one-process", action="store_true",
+        help="run all emulated vehicles in one `sim-bridge swarm` process",
+    )  # fmt: skip
+    p.add_argument("--no-progress", action="store_true", help="no live progress table")
+    p.add_argument("--no-plots", action="store_true", help="write report.json only")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler: fly, print the summary, return 0 on success, 1 on failure, 130 if interrupted."""
+    import sys
+
+    from sim_bridge.launcher import FlyOptions, fly, summary_lines
+
+    if not args.mission.is_file():
+        raise UserError(f"{args.mission}: file not found; give a mission .toml file")
+    opts = FlyOptions(
+        mission_path=args.mission,
+        out_dir=args.out,
+        autopilot=args.autopilot,
+        response=args.response,
+        timeout_s=args.timeout,
+        instance_base=args.instance_base,
+        zenoh_base_port=args.zenoh_base_port,
+        progress="off" if args.no_progress else ("live" if sys.stdout.isatty() else "lines"),
+        vehicles_in_one_process=args.vehicles_in_one_process,
+        plots=not args.no_plots,
+    )
+    result = fly(opts, echo=lambda s: print(s, flush=True))
+    for line in summary_lines(result.report, result.out_dir, result.plots):
+        print(line, flush=True)
+    if result.exit_code != 0:
+        print(f"sim-bridge fly: {result.reason}", file=sys.stderr, flush=True)
+    return result.exit_code

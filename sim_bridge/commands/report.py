@@ -1,0 +1,76 @@
+"""`sim-bridge report DIR`: recompute report.json and redraw the plots from a run's logs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from companion.errors import UserError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``report`` sub-command."""
+    p = subparsers.add_parser(
+        "report",
+        help="redraw report.json and the plots of a `sim-bridge fly` run from its logs",
+    )
+    p.add_argument("run_dir", type=Path, metavar="DIR", help="run directory of `sim-bridge fly`")
+    p.add_argument(
+        "--mission", type=Path, default=None,
+        help="mission file (default: DIR/mission.toml, the copy the run kept)",
+    )  # fmt: skip
+    p.add_argument("--no-plots", action="store_true", help="write report.json only")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler: 0 if the run in DIR was a success, 1 if not, 2 on bad input."""
+    from sim_bridge.launcher import load_for_flight, make_report, summary_lines
+
+    d: Path = args.run_dir
+    if not d.is_dir():
+        raise UserError(f"{d}: not a directory; give the run directory of `sim-bridge fly`")
+    mission_path = args.mission or d / "mission.toml"
+    if not mission_path.is_file():
+        raise UserError(f"{mission_path}: file not found; pass --mission MISSION")
+    mission, geometry = load_for_flight(mission_path)
+    old: dict = {}
+    if (d / "report.json").is_file():
+        try:
+            old = json.loads((d / "report.json").read_text())
+        except ValueError:
+            old = {}
+    codes: dict[int, int | None] | None = None
+    if (d / "pids.json").is_file():
+        try:
+            procs = json.loads((d / "pids.json").read_text()).get("processes", [])
+            codes = {
+                int(p["agent"]): (None if p.get("stopped_by_launcher") else p.get("exit_code"))
+                for p in procs
+                if p.get("role") == "companion" and p.get("agent") is not None
+            }
+        except (ValueError, KeyError, TypeError):
+            codes = None
+    # Keep the launcher's own reason (timeout, interrupted, a process died) from the first report.
+    launcher_reason = old.get("launcher_reason")
+    keep = {
+        k: old[k]
+        for k in (
+            "response",
+            "wall_time_s",
+            "timeout_s",
+            "instance_base",
+            "zenoh_base_port",
+            "vehicles_in_one_process",
+        )
+        if k in old
+    }
+    autopilot = old.get("autopilot") or mission.vehicle.autopilot
+    report, plots = make_report(
+        d, mission, geometry, autopilot, codes, launcher_reason, plots=not args.no_plots,
+        extra={**keep, "out_dir": str(d), "launcher_reason": launcher_reason},
+    )  # fmt: skip
+    for line in summary_lines(report, d, plots):
+        print(line)
+    return 0 if report["success"] else 1

@@ -1,0 +1,727 @@
+"""Multi-process SITL launcher behind `sim-bridge fly MISSION`.
+
+For a mission with N agents it starts, in this order,
+
+1. one emulated vehicle per agent: ``python -m sim_bridge vehicle --instance B+i
+   --home LAT,LON,ALT --autopilot A --response R --gcs-port 0`` (home = the agent's spawn point,
+   mission ENU -> geodetic about the mission origin), or one ``python -m sim_bridge swarm``
+   process for all of them (``vehicles_in_one_process``);
+2. one companion per agent: ``python -m companion run MISSION --agent ID --mavlink
+   udpin://127.0.0.1:(14540+B+i) --log DIR [--zenoh-base-port P]``;
+
+captures every process's output in the run directory (``vehicle_<id>.log``,
+``companion_<id>.stdout`` / ``.stderr``), records their PIDs in ``DIR/pids.json``, follows the
+companions' flight logs (``agent_<id>.jsonl``) for the live progress view, and stops every process
+it started, by PID (SIGTERM, bounded wait, SIGKILL), on success, failure, timeout, SIGINT and
+SIGTERM. Children run in their own session (a terminal Ctrl-C reaches only the launcher, which
+then stops them in order) and get SIGTERM from the kernel if the launcher itself dies.
+
+The report (``report.json`` and plots, :mod:`sim_bridge.report`) is written in every case.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from companion.errors import UserError
+from sim_bridge import report as rpt
+
+API_PORT_BASE = 14540  # the vehicle of instance I sends to 127.0.0.1:(14540 + I)
+MAX_INSTANCE = 39  # instance >= 40 would bind 14580 + I = 14540 + (I + 40)
+STARTUP_MARGIN_S = 30.0  # added to the mission's phase timeouts for the default --timeout
+FAILURE_GRACE_S = 10.0  # after one companion fails, time the others get to finish on their own
+STOP_GRACE_S = 5.0  # SIGTERM -> SIGKILL
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+class Interrupted(Exception):
+    """The launcher received SIGINT or SIGTERM."""
+
+    def __init__(self, signame: str) -> None:
+        super().__init__(signame)
+        self.signame = signame
+
+
+@dataclass
+class FlyOptions:
+    """Options of one `sim-bridge fly` run (see the CLI for their meaning)."""
+
+    mission_path: Path
+    out_dir: Path | None = None
+    autopilot: str | None = None  # None: the mission's [vehicle] autopilot
+    response: str | None = None  # None: the mission's [vehicle] response
+    timeout_s: float | None = None  # None: derived from the mission
+    instance_base: int = 0
+    zenoh_base_port: int | None = None  # None: the mission's [transport] base_port
+    progress: str = "live"  # "live" (rich table), "lines" (phase changes as lines), "off"
+    vehicles_in_one_process: bool = False
+    plots: bool = True
+    python: str = sys.executable
+
+
+@dataclass
+class Child:
+    """One process started by the launcher."""
+
+    role: str  # "vehicle" | "swarm" | "companion"
+    agent: int | None
+    cmd: list[str]
+    proc: subprocess.Popen
+    outputs: list[IO[bytes]] = field(default_factory=list)
+    started_t: float = field(default_factory=time.time)
+    exit_code: int | None = None
+    stopped_by_launcher: bool = False
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def poll(self) -> int | None:
+        if self.exit_code is None:
+            code = self.proc.poll()
+            if code is not None:
+                self.exit_code = code
+                self._close()
+        return self.exit_code
+
+    def _close(self) -> None:
+        for f in self.outputs:
+            with contextlib.suppress(OSError):
+                f.close()
+        self.outputs = []
+
+
+@dataclass
+class FlyResult:
+    """Outcome of a run: exit status for the CLI, the report, where it is."""
+
+    exit_code: int
+    reason: str
+    out_dir: Path
+    report: dict[str, Any]
+    plots: list[Path]
+
+
+# --------------------------------------------------------------------------------------------
+# Mission-derived settings
+# --------------------------------------------------------------------------------------------
+
+
+def default_timeout_s(mission: Any) -> float:
+    """Whole-run bound (s): every phase timeout of the mission, its formation duration and hold,
+    plus a start-up margin."""
+    p = mission.phases
+    return float(
+        p.connect_timeout_s
+        + p.healthy_timeout_s
+        + p.takeoff_timeout_s
+        + p.barrier_timeout_s
+        + mission.mission.duration_s
+        + p.hold_s
+        + p.land_timeout_s
+        + STARTUP_MARGIN_S
+    )
+
+
+def vehicle_homes(mission: Any) -> list[tuple[float, float, float]]:
+    """Geodetic home (lat deg, lon deg, alt m AMSL) of each agent: its spawn point (ENU m)
+    about the mission origin."""
+    try:
+        from companion.vehicle.frames import enu_to_geodetic
+    except ImportError:  # pragma: no cover - frames is part of the project
+        import pymap3d
+
+        def enu_to_geodetic(p: Any, o: Any) -> tuple[float, float, float]:
+            return pymap3d.enu2geodetic(p[0], p[1], p[2], o.lat, o.lon, o.alt)
+
+    o = mission.mission.origin
+    return [
+        tuple(float(v) for v in enu_to_geodetic(np.asarray(a.spawn, dtype=float), o))
+        for a in mission.agents
+    ]
+
+
+def default_out_dir(mission_name: str, root: Path = Path("runs")) -> Path:
+    """A fresh folder ``runs/<mission>-YYYYmmdd-HHMMSS[-k]``."""
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = root / f"{mission_name}-{stamp}"
+    path, k = base, 1
+    while path.exists():
+        k += 1
+        path = Path(f"{base}-{k}")
+    return path
+
+
+def child_env() -> dict[str, str]:
+    """Environment for the children: this source tree importable, unbuffered output."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO_ROOT) + (
+        os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else ""
+    )
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+    """Child set-up: SIGTERM when the launcher dies (Linux prctl PR_SET_PDEATHSIG)."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)
+
+
+def swarm_available() -> bool:
+    """Whether the emulator has the one-process-for-all-vehicles mode (`sim-bridge swarm`)."""
+    import importlib.util
+
+    return importlib.util.find_spec("sim_bridge.commands.swarm") is not None
+
+
+# --------------------------------------------------------------------------------------------
+# Live progress
+# --------------------------------------------------------------------------------------------
+
+
+class LogFollower:
+    """Follows one growing JSON-lines file; yields complete new records."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._offset = 0
+        self._partial = b""
+
+    def read(self) -> list[dict[str, Any]]:
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self._offset)
+                data = f.read()
+        except FileNotFoundError:
+            return []
+        self._offset += len(data)
+        data = self._partial + data
+        *lines, self._partial = data.split(b"\n")
+        out = []
+        for line in lines:
+            with contextlib.suppress(ValueError):
+                rec = json.loads(line)
+                if isinstance(rec, dict):
+                    out.append(rec)
+        return out
+
+
+@dataclass
+class AgentView:
+    phase: str = "STARTING"
+    pos: np.ndarray | None = None
+    last_event: str = ""
+    t: float = 0.0
+
+
+class Progress:
+    """Latest phase and position per agent from the flight logs; formation errors from them."""
+
+    def __init__(self, run_dir: Path, geometry: rpt.Geometry) -> None:
+        self.geometry = geometry
+        self.followers = {i: LogFollower(run_dir / f"agent_{i}.jsonl") for i in geometry.ids}
+        self.views = {i: AgentView() for i in geometry.ids}
+        self.min_margin_seen: float | None = None
+        self._reported: dict[int, str] = {}
+
+    def phase_changes(self) -> list[tuple[int, str]]:
+        """(agent, new phase) for every agent whose phase changed since the last call."""
+        out = []
+        for i, v in self.views.items():
+            if v.phase != "STARTING" and self._reported.get(i) != v.phase:
+                self._reported[i] = v.phase
+                out.append((i, v.phase))
+        return out
+
+    def update(self) -> None:
+        for i, fol in self.followers.items():
+            v = self.views[i]
+            for rec in fol.read():
+                kind = rec.get("type")
+                if kind == "state":
+                    v.phase = str(rec.get("phase", v.phase)).upper()
+                    pos = rec.get("pos")
+                    if isinstance(pos, list) and len(pos) == 3:
+                        v.pos = np.asarray(pos, dtype=float)
+                    v.t = float(rec.get("t", v.t))
+                elif kind == "event":
+                    v.last_event = f"{rec.get('event', '')}: {rec.get('detail', '')}"[:60]
+                    name = rpt._phase_from_detail(str(rec.get("detail", "")))
+                    if rec.get("event") == "phase" and name:
+                        v.phase = name
+                elif kind == "summary":
+                    v.last_event = f"summary: {'ok' if rec.get('ok') else rec.get('reason')}"[:60]
+        m = self.current_margin()
+        if m is not None:
+            self.min_margin_seen = (
+                m if self.min_margin_seen is None else min(m, self.min_margin_seen)
+            )
+
+    def _q(self) -> np.ndarray | None:
+        if any(v.pos is None for v in self.views.values()):
+            return None
+        return np.stack([self.views[i].pos for i in self.geometry.ids])  # type: ignore[misc]
+
+    def worst_distance_error(self) -> float | None:
+        """max |r_ij - d_ij| (m) over the edges, from the latest positions."""
+        q = self._q()
+        if q is None or not len(self.geometry.edges):
+            return None
+        return float(
+            np.max(np.abs(rpt.edge_lengths(q, self.geometry.edges) - self.geometry.distances_m))
+        )
+
+    def current_margin(self) -> float | None:
+        """min r_ij - c_ij (m) over all pairs, from the latest positions."""
+        q = self._q()
+        return None if q is None else float(rpt.pair_margins(q, self.geometry.collision_m))
+
+    def render(self, elapsed_s: float, title: str) -> Any:
+        from rich.table import Table
+
+        werr = self.worst_distance_error()
+        marg = self.current_margin()
+        caption = (
+            f"elapsed {elapsed_s:6.1f} s | worst distance error "
+            f"{'-' if werr is None else f'{werr:.3f} m'} | smallest pair margin "
+            f"{'-' if marg is None else f'{marg:.2f} m'} (min so far "
+            f"{'-' if self.min_margin_seen is None else f'{self.min_margin_seen:.2f} m'})"
+        )
+        table = Table(title=title, caption=caption, expand=False)
+        table.add_column("agent", justify="right")
+        table.add_column("phase")
+        table.add_column("position ENU (m)")
+        table.add_column("last event")
+        for i, v in self.views.items():
+            pos = "-" if v.pos is None else " ".join(f"{x:6.2f}" for x in v.pos)
+            table.add_row(str(i), v.phase, pos, v.last_event)
+        return table
+
+
+# --------------------------------------------------------------------------------------------
+# The launcher
+# --------------------------------------------------------------------------------------------
+
+
+class Launcher:
+    """Starts, watches and stops the processes of one run. Use :func:`fly` for the whole job."""
+
+    def __init__(self, mission: Any, opts: FlyOptions, out_dir: Path) -> None:
+        self.mission = mission
+        self.opts = opts
+        self.out_dir = out_dir
+        self.children: list[Child] = []
+        self.autopilot = opts.autopilot or mission.vehicle.autopilot
+        self.response = opts.response or mission.vehicle.response
+        self.ids = tuple(mission.ids)
+        self.t_start = time.time()
+
+    # ------------------------------------------------------------------ process handling
+
+    def _start(self, role: str, agent: int | None, cmd: list[str], out: str, err: str) -> Child:
+        fo = open(self.out_dir / out, "ab")  # noqa: SIM115 - closed when the child exits
+        fe = fo if err == out else open(self.out_dir / err, "ab")  # noqa: SIM115
+        # No SIGINT/SIGTERM between the fork and the bookkeeping: every child is recorded.
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            proc = subprocess.Popen(
+                cmd,
+                stdin=subprocess.DEVNULL,
+                stdout=fo,
+                stderr=fe if fe is not fo else subprocess.STDOUT,
+                cwd=os.getcwd(),
+                env=child_env(),
+                start_new_session=True,
+                preexec_fn=_die_with_parent,  # single-threaded launcher
+            )
+            child = Child(role, agent, cmd, proc, [fo] if fe is fo else [fo, fe])
+            self.children.append(child)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+        self.write_pids()
+        return child
+
+    def write_pids(self) -> None:
+        """Record every started process (role, agent, pid, command, exit code) in pids.json."""
+        data = {
+            "launcher_pid": os.getpid(),
+            "mission": str(self.opts.mission_path),
+            "processes": [
+                {
+                    "role": c.role,
+                    "agent": c.agent,
+                    "pid": c.pid,
+                    "cmd": c.cmd,
+                    "exit_code": c.exit_code,
+                    "stopped_by_launcher": c.stopped_by_launcher,
+                }
+                for c in self.children
+            ],
+        }
+        tmp = self.out_dir / "pids.json.tmp"
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+        tmp.replace(self.out_dir / "pids.json")
+
+    def start_vehicles(self) -> None:
+        homes = vehicle_homes(self.mission)
+        py = [self.opts.python, "-m", "sim_bridge"]
+        b = self.opts.instance_base
+        if self.opts.vehicles_in_one_process:
+            if not swarm_available():
+                raise UserError(
+                    "--vehicles-in-one-process: this emulator has no `sim-bridge swarm` mode; "
+                    "run without the option"
+                )
+            cmd = [
+                *py, "swarm", "--instance-base", str(b), "--count", str(len(self.ids)),
+                "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
+                "--homes", ";".join(f"{la:.9f},{lo:.9f},{al:.3f}" for la, lo, al in homes),
+            ]  # fmt: skip
+            self._start("swarm", None, cmd, "vehicles.log", "vehicles.log")
+            return
+        for i, (agent, (lat, lon, alt)) in enumerate(zip(self.ids, homes, strict=True)):
+            cmd = [
+                *py, "vehicle", "--instance", str(b + i),
+                "--home", f"{lat:.9f},{lon:.9f},{alt:.3f}",
+                "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
+            ]  # fmt: skip
+            self._start("vehicle", agent, cmd, f"vehicle_{agent}.log", f"vehicle_{agent}.log")
+
+    def start_companions(self) -> None:
+        b = self.opts.instance_base
+        for i, agent in enumerate(self.ids):
+            cmd = [
+                self.opts.python, "-m", "companion", "run", str(self.opts.mission_path),
+                "--agent", str(agent), "--mavlink", f"udpin://127.0.0.1:{API_PORT_BASE + b + i}",
+                "--log", str(self.out_dir),
+            ]  # fmt: skip
+            if self.opts.zenoh_base_port is not None:
+                cmd += ["--zenoh-base-port", str(self.opts.zenoh_base_port)]
+            self._start(
+                "companion", agent, cmd, f"companion_{agent}.stdout", f"companion_{agent}.stderr"
+            )
+
+    def stop_all(self) -> None:
+        """Stop every child still running, companions first: SIGTERM, bounded wait, SIGKILL;
+        then SIGKILL anything left in the children's own process groups."""
+        for group in (("companion",), ("vehicle", "swarm")):
+            live = [c for c in self.children if c.role in group and c.poll() is None]
+            for c in live:
+                c.stopped_by_launcher = True
+                with contextlib.suppress(ProcessLookupError):
+                    c.proc.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + STOP_GRACE_S
+            for c in live:
+                try:
+                    c.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    with contextlib.suppress(ProcessLookupError):
+                        c.proc.kill()
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        c.proc.wait(timeout=STOP_GRACE_S)
+                c.poll()
+        for c in self.children:  # grandchildren, if any, share the child's session/group
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(c.pid, signal.SIGKILL)
+        self.write_pids()
+
+    # ------------------------------------------------------------------ watching
+
+    def stderr_tail(self, child: Child) -> str:
+        """Last meaningful line of a child's stderr (or log), for a one-line reason."""
+        name = (
+            f"companion_{child.agent}.stderr"
+            if child.role == "companion"
+            else (f"vehicle_{child.agent}.log" if child.role == "vehicle" else "vehicles.log")
+        )
+        try:
+            lines = (self.out_dir / name).read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        for line in reversed(lines):
+            if line.strip():
+                return line.strip()[:300]
+        return ""
+
+    def watch(
+        self, deadline_s: float, progress: Progress, on_tick: Callable[[], None]
+    ) -> str | None:
+        """Wait for the companions to finish. Returns the launcher's failure reason, or None
+        when every companion exited on its own (the report decides about success)."""
+        t_fail: float | None = None
+        reason: str | None = None
+        comps = [c for c in self.children if c.role == "companion"]
+        vehicles = [c for c in self.children if c.role != "companion"]
+        while True:
+            progress.update()
+            on_tick()
+            for c in vehicles:
+                if c.poll() is not None and reason is None:
+                    reason = (
+                        f"{c.role} of agent {c.agent} exited {c.exit_code} during the flight: "
+                        f"{self.stderr_tail(c) or 'no output'}"
+                    )
+                    return reason
+            for c in comps:
+                if c.poll() not in (None, 0) and t_fail is None:
+                    t_fail = time.monotonic()
+                    self.write_pids()
+            if all(c.poll() is not None for c in comps):
+                self.write_pids()
+                return None
+            now = time.monotonic()
+            if t_fail is not None and now - t_fail > FAILURE_GRACE_S:
+                return None  # the report names the first failed companion
+            if now > deadline_s:
+                phases = ", ".join(f"{i}:{v.phase}" for i, v in progress.views.items())
+                return (
+                    f"timeout after {self.opts.timeout_s:.0f} s (--timeout) with companions still "
+                    f"running; phases {phases}"
+                )
+            time.sleep(0.2)
+
+    def exit_codes(self) -> dict[int, int | None]:
+        """Companion exit status per agent id (None: stopped by the launcher / still running)."""
+        out: dict[int, int | None] = {}
+        for c in self.children:
+            if c.role == "companion" and c.agent is not None:
+                out[c.agent] = None if c.stopped_by_launcher else c.exit_code
+        return out
+
+    def first_companion_failure(self) -> str | None:
+        """One line for the first companion that exited non-zero on its own (by exit time)."""
+        failed = [
+            c
+            for c in self.children
+            if c.role == "companion" and not c.stopped_by_launcher and c.exit_code not in (None, 0)
+        ]
+        if not failed:
+            return None
+        c = failed[0]
+        log = rpt.read_agent_log(self.out_dir / f"agent_{c.agent}.jsonl", c.agent or 0)
+        why = (log.summary or {}).get("reason") or self.stderr_tail(c) or "no output"
+        phase = log.last_phase() or "before its first log line"
+        return f"agent {c.agent}: companion exited {c.exit_code} in phase {phase}: {why}"
+
+
+# --------------------------------------------------------------------------------------------
+# The whole job
+# --------------------------------------------------------------------------------------------
+
+
+def load_for_flight(path: Path) -> tuple[Any, rpt.Geometry]:
+    """Load and validate the mission (UserError on a bad file) and its formation geometry."""
+    from companion.config import load_mission
+
+    mission = load_mission(path)
+    spec = mission.formation_spec()
+    return mission, rpt.Geometry.from_spec(spec)
+
+
+def check_options(mission: Any, opts: FlyOptions) -> None:
+    """Port and option sanity (UserError)."""
+    n = len(mission.agents)
+    if opts.instance_base < 0 or opts.instance_base + n - 1 > MAX_INSTANCE:
+        raise UserError(
+            f"--instance-base {opts.instance_base}: instances {opts.instance_base}.."
+            f"{opts.instance_base + n - 1} leave 0..{MAX_INSTANCE} (ports 14540+I and 14580+I "
+            "would collide); use a smaller base"
+        )
+    if opts.timeout_s is not None and opts.timeout_s <= 0:
+        raise UserError(f"--timeout {opts.timeout_s}: must be > 0 s")
+    if opts.zenoh_base_port is not None and not 1024 <= opts.zenoh_base_port <= 65535 - n:
+        raise UserError(
+            f"--zenoh-base-port {opts.zenoh_base_port}: use a port in 1024..{65535 - n}"
+        )
+
+
+def make_report(
+    out_dir: Path,
+    mission: Any,
+    geometry: rpt.Geometry,
+    autopilot: str,
+    exit_codes: dict[int, int | None] | None,
+    failure_reason: str | None,
+    plots: bool = True,
+    extra: dict[str, Any] | None = None,
+) -> tuple[dict[str, Any], list[Path]]:
+    """Build report.json (and the plots) from the logs in ``out_dir``."""
+    dt = min(0.02, 1.0 / float(mission.mission.rate_hz))
+    run = rpt.load_run(out_dir, geometry, dt_s=dt)
+    report = rpt.build_report(
+        run,
+        mission=mission.mission.name,
+        autopilot=autopilot,
+        distance_tol=mission.phases.converged_distance_tol,
+        volume_tol=mission.phases.converged_volume_tol,
+        exit_codes=exit_codes,
+        failure_reason=failure_reason,
+        extra=extra,
+    )
+    paths: list[Path] = []
+    if plots:
+        try:
+            paths = rpt.plot_report(run, out_dir, title=mission.mission.name)
+        except Exception as exc:  # a plot problem must not hide the result
+            report["plot_error"] = f"{type(exc).__name__}: {exc}"
+    report["plots"] = [p.name for p in paths]
+    rpt.write_report(out_dir, report)
+    return report, paths
+
+
+def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
+    """Fly a mission end to end; always writes report.json; never leaves a process behind."""
+    mission, geometry = load_for_flight(opts.mission_path)
+    check_options(mission, opts)
+    if opts.timeout_s is None:
+        opts.timeout_s = default_timeout_s(mission)
+    out_dir = opts.out_dir or default_out_dir(mission.mission.name)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with contextlib.suppress(OSError, shutil.SameFileError):
+        shutil.copyfile(opts.mission_path, out_dir / "mission.toml")
+    launcher = Launcher(mission, opts, out_dir)
+    title = (
+        f"{mission.mission.name}: {len(mission.agents)} agents, {launcher.autopilot} "
+        f"({launcher.response}) -> {out_dir}"
+    )
+    echo(title)
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        raise Interrupted(signal.Signals(signum).name)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    reason: str | None = None
+    interrupted = False
+    live = None
+    try:
+        progress = Progress(out_dir, geometry)
+        t0 = time.monotonic()
+        if opts.progress == "live":
+            from rich.console import Console
+            from rich.live import Live
+
+            live = Live(
+                progress.render(0.0, title), console=Console(stderr=False), refresh_per_second=4
+            )
+            live.start()
+
+        def tick() -> None:
+            if live is not None:
+                live.update(progress.render(time.monotonic() - t0, title))
+            elif opts.progress == "lines":
+                for agent, phase in progress.phase_changes():
+                    echo(f"[{time.monotonic() - t0:6.1f} s] agent {agent}: {phase}")
+
+        launcher.start_vehicles()
+        time.sleep(0.5)
+        dead = [c for c in launcher.children if c.poll() is not None]
+        if dead:
+            c = dead[0]
+            reason = (
+                f"{c.role} of agent {c.agent} could not start (exit {c.exit_code}): "
+                f"{launcher.stderr_tail(c) or 'no output'}"
+            )
+        else:
+            launcher.start_companions()
+            reason = launcher.watch(t0 + opts.timeout_s, progress, tick)
+    except Interrupted as exc:
+        interrupted = True
+        reason = f"interrupted by {exc.signame}"
+    finally:
+        # Ignore further Ctrl-C while stopping: stopping must complete.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        try:
+            if live is not None:
+                live.stop()
+            launcher.stop_all()
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+    if reason is None:
+        reason = launcher.first_companion_failure()
+    elapsed = time.time() - launcher.t_start
+    report, plots = make_report(
+        out_dir,
+        mission,
+        geometry,
+        launcher.autopilot,
+        launcher.exit_codes(),
+        reason,
+        plots=opts.plots,
+        extra={
+            "response": launcher.response,
+            "out_dir": str(out_dir),
+            "wall_time_s": round(elapsed, 2),
+            "timeout_s": opts.timeout_s,
+            "instance_base": opts.instance_base,
+            "zenoh_base_port": opts.zenoh_base_port,
+            "vehicles_in_one_process": opts.vehicles_in_one_process,
+            "launcher_reason": reason,
+        },
+    )
+    ok = bool(report["success"])
+    code = 0 if ok else (130 if interrupted else 1)
+    return FlyResult(code, str(report["reason"]), out_dir, report, plots)
+
+
+def summary_lines(report: dict[str, Any], out_dir: Path, plots: list[Path]) -> list[str]:
+    """Human summary of a report (what `sim-bridge fly` / `report` print at the end)."""
+
+    def f(v: Any, fmt: str, unit: str) -> str:
+        return "-" if v is None else f"{v:{fmt}} {unit}"
+
+    lines = [
+        f"converged: {'yes' if report['converged'] else 'no'}"
+        + (
+            f" in {report['convergence_time_s']:.1f} s"
+            if report.get("convergence_time_s") is not None
+            else ""
+        )
+        + f"; final max distance error {f(report['max_final_distance_error_m'], '.4f', 'm')}"
+        + f", volume error {f(report['max_final_volume_error_m3'], '.4f', 'm^3')}"
+        + f", volume signs {'ok' if report['volume_signs_ok'] else 'WRONG'}",
+        f"smallest pair margin r-c {f(report['min_margin_m'], '.3f', 'm')}"
+        + ("  COLLISION" if report.get("collision") else "")
+        + f"; landed and disarmed: {'yes' if report['landed_disarmed'] else 'no'}",
+    ]
+    rates = [
+        a.get("control_rate_hz")
+        for a in report["per_agent"].values()
+        if a.get("control_rate_hz") is not None
+    ]
+    ages = [
+        a.get("neighbour_age_ms_p99")
+        for a in report["per_agent"].values()
+        if a.get("neighbour_age_ms_p99") is not None
+    ]
+    if rates:
+        lines.append(
+            f"control rate {min(rates):.1f}-{max(rates):.1f} Hz; neighbour age p99 "
+            f"<= {max(ages):.0f} ms"
+            if ages
+            else f"control rate {min(rates):.1f} Hz"
+        )
+    lines.append(f"report: {out_dir / 'report.json'}")
+    if plots:
+        lines.append("plots: " + ", ".join(str(p) for p in plots))
+    verdict = "SUCCESS" if report["success"] else f"FAILED: {report['reason']}"
+    lines.append(verdict)
+    return lines
