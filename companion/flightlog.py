@@ -1,0 +1,199 @@
+"""The companion's JSON-lines flight log: ``DIR/agent_<id>.jsonl``, one object per line.
+
+Every line is written with one ``write`` of a complete line followed by ``flush``, so a killed
+process leaves only complete lines behind (at most the line being written is lost). Line types
+(every line has ``t``, UNIX time in s, and ``type``): ``start``, ``state``, ``event``, ``summary``
+(the last line on a clean exit). Field lists are in the contract (docs) and in the methods
+below. Non-finite floats are written as ``null`` (strict JSON).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+
+def _clean(value: Any) -> Any:
+    """JSON-safe copy: numpy -> python, NaN/inf -> None, enums -> names."""
+    if isinstance(value, float | np.floating):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    if isinstance(value, bool | np.bool_):
+        return bool(value)
+    if isinstance(value, int | np.integer):
+        return int(value)
+    if isinstance(value, np.ndarray):
+        return [_clean(v) for v in value.tolist()]
+    if isinstance(value, Mapping):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    if hasattr(value, "name") and hasattr(value, "value"):  # Enum
+        return value.name
+    return value
+
+
+def vec(v: Sequence[float] | np.ndarray | None) -> list[float | None] | None:
+    """A 3-vector as a list of floats (None entries for non-finite), or None."""
+    if v is None:
+        return None
+    return [_clean(float(x)) for x in np.asarray(v, dtype=float).reshape(-1)]
+
+
+def percentile(values: Iterable[float], q: float) -> float | None:
+    """The ``q``-th percentile (0..100) of the finite values, or None if there are none."""
+    a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    if a.size == 0:
+        return None
+    return float(np.percentile(a, q))
+
+
+class FlightLog:
+    """Append-only JSON-lines writer with the summary statistics of the run.
+
+    ``FlightLog(directory, agent_id)`` creates ``directory`` if needed and opens
+    ``agent_<id>.jsonl`` for appending (line-buffered, flushed after every line).
+    """
+
+    def __init__(self, directory: str | os.PathLike, agent_id: int) -> None:
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.path = self.directory / f"agent_{agent_id}.jsonl"
+        self._fh: IO[str] | None = open(self.path, "a", encoding="utf-8", buffering=1)  # noqa: SIM115
+        self.agent_id = agent_id
+        self.event_counts: Counter[str] = Counter()
+        self.periods_ms: list[float] = []
+        self.compute_ms: list[float] = []
+        self.nbr_age_ms: list[float] = []
+        self.lines = 0
+
+    def write(self, obj: Mapping[str, Any]) -> None:
+        """Write one object as one line (``t`` added if missing) and flush it."""
+        if self._fh is None:
+            return
+        rec = {"t": time.time()}
+        rec.update(obj)
+        line = json.dumps(_clean(rec), allow_nan=False, separators=(",", ":")) + "\n"
+        self._fh.write(line)
+        self._fh.flush()
+        self.lines += 1
+
+    def start(
+        self, *, mission: str, index: int, rate_hz: float, mavlink: str, **extra: Any
+    ) -> None:
+        """The first line: who is flying what."""
+        self.write(
+            {
+                "type": "start",
+                "agent": self.agent_id,
+                "mission": mission,
+                "index": index,
+                "rate_hz": rate_hz,
+                "mavlink": mavlink,
+                "pid": os.getpid(),
+                **extra,
+            }
+        )
+
+    def state(
+        self,
+        *,
+        phase: str,
+        pos: Any,
+        vel: Any,
+        u: Any,
+        min_margin_m: float | None,
+        nbr_age_ms: Mapping[int, float | None],
+        period_ms: float | None,
+        compute_ms: float | None,
+        record_timing: bool = True,
+        **extra: Any,
+    ) -> None:
+        """One control step: own state (ENU m, m/s), command ``u`` (ENU m/s^2, or None), timing.
+
+        With ``record_timing`` the step's period, compute time and the age of the oldest
+        neighbour sample used count in the summary percentiles (formation phases)."""
+        if record_timing:
+            if period_ms is not None:
+                self.periods_ms.append(float(period_ms))
+            if compute_ms is not None:
+                self.compute_ms.append(float(compute_ms))
+            ages = [a for a in nbr_age_ms.values() if a is not None]
+            if ages:
+                self.nbr_age_ms.append(max(ages))
+        self.write(
+            {
+                "type": "state",
+                "phase": phase,
+                "pos": vec(pos),
+                "vel": vec(vel),
+                "u": vec(u),
+                "min_margin_m": min_margin_m,
+                "nbr_age_ms": {str(k): v for k, v in nbr_age_ms.items()},
+                "period_ms": period_ms,
+                "compute_ms": compute_ms,
+                **extra,
+            }
+        )
+
+    def event(self, event: str, detail: str, phase: str) -> None:
+        """Something happened (phase change, failsafe, command...)."""
+        self.event_counts[event] += 1
+        self.write({"type": "event", "event": event, "detail": detail, "phase": phase})
+
+    def summary(
+        self,
+        *,
+        ok: bool,
+        reason: str,
+        setpoints_sent: int,
+        nominal_rate_hz: float,
+        **extra: Any,
+    ) -> dict[str, Any]:
+        """The last line of a clean exit; returns what it wrote."""
+        p = self.periods_ms
+        mean_period = float(np.mean(p)) if p else None
+        jitter = [abs(x - 1e3 / nominal_rate_hz) for x in p]
+        rec = {
+            "type": "summary",
+            "agent": self.agent_id,
+            "ok": bool(ok),
+            "reason": reason,
+            "setpoints_sent": int(setpoints_sent),
+            "control_rate_hz": (1e3 / mean_period) if mean_period else None,
+            "neighbour_age_ms_p50": percentile(self.nbr_age_ms, 50),
+            "neighbour_age_ms_p99": percentile(self.nbr_age_ms, 99),
+            "loop_compute_ms_p50": percentile(self.compute_ms, 50),
+            "loop_compute_ms_p99": percentile(self.compute_ms, 99),
+            "period_jitter_ms_p99": percentile(jitter, 99),
+            "events": dict(self.event_counts),
+            **extra,
+        }
+        self.write(rec)
+        return rec
+
+    def close(self) -> None:
+        """Close the file (idempotent)."""
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+def read_log(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """Parse a flight log; raises ValueError naming the line that is not valid JSON."""
+    out = []
+    with open(path, encoding="utf-8") as fh:
+        for n, line in enumerate(fh, 1):
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{path}:{n}: not valid JSON: {exc}") from None
+    return out
