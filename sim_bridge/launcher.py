@@ -697,7 +697,12 @@ def summary_lines(report: dict[str, Any], out_dir: Path, plots: list[Path]) -> l
         )
         + f"; final max distance error {f(report['max_final_distance_error_m'], '.4f', 'm')}"
         + f", volume error {f(report['max_final_volume_error_m3'], '.4f', 'm^3')}"
-        + f", volume signs {'ok' if report['volume_signs_ok'] else 'WRONG'}",
+        + ", volume signs "
+        + (
+            "-"
+            if report.get("max_final_volume_error_m3") is None
+            else ("ok" if report["volume_signs_ok"] else "WRONG")
+        ),
         f"smallest pair margin r-c {f(report['min_margin_m'], '.3f', 'm')}"
         + ("  COLLISION" if report.get("collision") else "")
         + f"; landed and disarmed: {'yes' if report['landed_disarmed'] else 'no'}",

@@ -256,10 +256,13 @@ class AgentLog:
 
 def _phase_from_detail(detail: str) -> str | None:
     """Phase name from a phase event's detail such as 'TAKEOFF -> FORMATION' or 'FORMATION'."""
-    if not detail:
-        return None
-    token = str(detail).replace("->", " ").split()
-    return token[-1].upper() if token else None
+    from companion.status import Phase
+
+    names = set(Phase.__members__)
+    for token in reversed(str(detail or "").replace("->", " ").replace(",", " ").split()):
+        if token.upper().strip(".:;()") in names:
+            return token.upper().strip(".:;()")
+    return None
 
 
 def read_agent_log(path: Path, agent: int) -> AgentLog:
