@@ -1,0 +1,368 @@
+"""Vectorised double-integrator simulation of many runs at once (E1 + E12), ENU m, s.
+
+State per run: q, p (N, 3). Integrator: classical RK4 at a fixed outer step (default
+dt = 0.01 s) with *step guarding* per run, so no step jumps across the barrier (pitfall 7.1):
+1. before a step, a run whose smallest pair margin m = min(r_ij - c_ij) is small is split into
+   2^L substeps with h <= 0.2 m / max(v_close, sqrt(2 max(k_a, k_r))) (closing speed and the
+   barrier's local stiffness ~ 2k/m^2), L <= ``max_refine``;
+   (margins below the barrier epsilon count as epsilon: the guarded force is constant there);
+2. after a (sub)step, a run whose margin fell below half its value at the start of that step
+   is redone as two half steps, recursively (total depth <= ``max_refine``).
+Far from contact this is plain RK4 at dt (accurate for the smooth dynamics: the settle times
+of RECONSTRUCTION 5.1 S1' are reproduced); near contact it resolves the stiff barrier.
+The minimum margin is sampled at every (sub)step end.
+
+Convergence (as in the mission file defaults): every edge within ``distance_tol`` (1 %) of
+d_ij and every volume within ``volume_tol`` (2 %) of |alpha*| with the right sign, and staying
+there until the end; the convergence time is the first sample time after which that holds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from .law import all_control_parts, clip_norm, saturate_parts
+from .spec import FormationSpec, Gains
+
+Saturation = Literal["priority", "clip"]
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Decimated record of one run: sample times (T,), q, p, u (T, N, 3) ENU m, m/s, m/s^2
+    (u after saturation), edge distances (T, E) m, volumes (T, L) m^3, min margin (T,) m."""
+
+    run: int
+    t_s: np.ndarray
+    q_m: np.ndarray
+    p_mps: np.ndarray
+    u_mps2: np.ndarray
+    distances_m: np.ndarray
+    volumes_m3: np.ndarray
+    min_margin_m: np.ndarray
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """Per-run outcome of :func:`simulate` (arrays of length R)."""
+
+    duration_s: float
+    dt_s: float
+    converged: np.ndarray  # bool: within tolerance at the end and since convergence_time_s
+    convergence_time_s: np.ndarray  # float, NaN if not converged
+    wrong_orientation: np.ndarray  # bool: distances within tolerance, some volume sign wrong
+    collision: np.ndarray  # bool: some pair at r <= c_ij at some (sub)step
+    min_margin_m: np.ndarray  # smallest r_ij - c_ij over all pairs and (sub)steps
+    final_max_distance_error_m: np.ndarray  # max_e |r_e - d_e| at the end (m)
+    final_max_volume_error_m3: np.ndarray  # max_s |alpha_s - alpha*_s| at the end (m^3)
+    final_volume_sign_ok: np.ndarray  # bool: every alpha_s has the sign of alpha*_s
+    final_speed_mps: np.ndarray  # max_i |p_i| at the end
+    final_q_m: np.ndarray  # (R, N, 3)
+    final_p_mps: np.ndarray  # (R, N, 3)
+    refined_steps: int  # number of (run, step) pairs that needed substeps
+    trajectory: Trajectory | None
+
+    @property
+    def runs(self) -> int:
+        """Number of runs R."""
+        return len(self.converged)
+
+    def summary(self) -> dict[str, float | int | None]:
+        """Aggregate figures (counts, medians, extremes), JSON-ready."""
+        ct = self.convergence_time_s[self.converged]
+        return {
+            "runs": self.runs,
+            "converged": int(self.converged.sum()),
+            "wrong_orientation": int(self.wrong_orientation.sum()),
+            "collisions": int(self.collision.sum()),
+            "median_convergence_time_s": float(np.median(ct)) if len(ct) else None,
+            "p90_convergence_time_s": float(np.percentile(ct, 90)) if len(ct) else None,
+            "max_convergence_time_s": float(ct.max()) if len(ct) else None,
+            "max_final_distance_error_m": float(self.final_max_distance_error_m.max()),
+            "max_final_volume_error_m3": float(self.final_max_volume_error_m3.max()),
+            "min_margin_m": float(self.min_margin_m.min()),
+            "refined_steps": int(self.refined_steps),
+        }
+
+
+def _pair_tables(spec: FormationSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    pr = spec.pairs
+    c = spec.collision_distance_m[pr[:, 0], pr[:, 1]]
+    lookup = {(int(a), int(b)): k for k, (a, b) in enumerate(pr)}
+    e_pair = np.array([lookup[(int(a), int(b))] for a, b in spec.edges], int)
+    return pr[:, 0], pr[:, 1], c, e_pair
+
+
+def _volumes(spec: FormationSpec, q: np.ndarray) -> np.ndarray:
+    if len(spec.volumes) == 0:
+        return np.zeros(q.shape[:-2] + (0,))
+    qa, qb, qc, qm = (q[..., spec.volumes[:, v], :] for v in range(4))
+    return np.einsum("...k,...k->...", qb - qa, np.cross(qc - qa, qm - qa)) / 6.0
+
+
+def simulate(
+    spec: FormationSpec,
+    gains: Gains,
+    q0_m: np.ndarray,
+    p0_mps: np.ndarray | None = None,
+    duration_s: float = 60.0,
+    dt_s: float = 0.01,
+    max_accel_mps2: float | None = None,
+    saturation: Saturation = "priority",
+    distance_tol: float = 0.01,
+    volume_tol: float = 0.02,
+    record_run: int | None = None,
+    record_every: int = 10,
+    max_refine: int = 10,
+    progress: Callable[[int, int], None] | None = None,
+) -> BatchResult:
+    """Simulate R runs of the closed loop q' = p, p' = u(q, p) at once (ENU m, s).
+
+    ``q0_m``: (R, N, 3) or (N, 3) initial positions; ``p0_mps`` initial velocities (default 0).
+    ``max_accel_mps2``: None = no limit; otherwise each agent's u is limited to that norm by
+    ``saturation`` = "priority" (:func:`companion.formation.law.saturate`, repulsion first) or
+    "clip" (plain norm clipping of the total, which can cancel the repulsion). Volume terms
+    off: pass ``Gains(k_v=0)``. ``record_run``: index of a run whose trajectory is kept,
+    every ``record_every`` steps. ``progress(step, steps)`` is called about 100 times.
+    """
+    q = np.array(q0_m, dtype=float)
+    if q.ndim == 2:
+        q = q[None]
+    R, N, _ = q.shape
+    if N != spec.n:
+        raise ValueError(f"q0 has {N} agents, spec has {spec.n}")
+    p = np.zeros_like(q) if p0_mps is None else np.broadcast_to(p0_mps, q.shape).astype(float)
+    if saturation not in ("priority", "clip"):
+        raise ValueError(f"saturation {saturation!r}: use 'priority' or 'clip'")
+    pi, pj, pc, e_pair = _pair_tables(spec)
+    d = np.asarray(spec.distances_m)
+    a_star = np.asarray(spec.volumes_m3)
+
+    def accel(qq: np.ndarray, pp: np.ndarray) -> np.ndarray:
+        rep, oth = all_control_parts(spec, gains, qq, pp)
+        if max_accel_mps2 is None:
+            return rep + oth
+        if saturation == "priority":
+            return saturate_parts(rep, oth, max_accel_mps2)
+        return clip_norm(rep + oth, max_accel_mps2)
+
+    def margins(qq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = qq[..., pj, :] - qq[..., pi, :]
+        r = np.sqrt(np.einsum("...k,...k->...", x, x))
+        return r, r - pc
+
+    def rk4(qq: np.ndarray, pp: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+        a1 = accel(qq, pp)
+        q2, p2 = qq + 0.5 * h * pp, pp + 0.5 * h * a1
+        a2 = accel(q2, p2)
+        q3, p3 = qq + 0.5 * h * p2, pp + 0.5 * h * a2
+        a3 = accel(q3, p3)
+        q4, p4 = qq + h * p3, pp + h * a3
+        a4 = accel(q4, p4)
+        qn = qq + (h / 6.0) * (pp + 2 * p2 + 2 * p3 + p4)
+        pn = pp + (h / 6.0) * (a1 + 2 * a2 + 2 * a3 + a4)
+        return qn, pn
+
+    refined = 0
+    stiff = np.sqrt(2.0 * max(gains.k_a, gains.k_r, 1e-12))
+    floor = max(gains.barrier_epsilon_m, 1e-6)  # below c + eps the guarded force is constant
+
+    def advance(qq, pp, m0, h, depth):
+        """One RK4 step of size h; runs whose margin halved are redone as two half steps."""
+        nonlocal refined
+        qn, pn = rk4(qq, pp, h)
+        _, mn_all = margins(qn)
+        mn = mn_all.min(axis=-1) if mn_all.shape[-1] else np.full(len(qq), np.inf)
+        step_min = mn.copy()
+        bad = (np.maximum(mn, floor) < 0.5 * np.maximum(m0, floor)) & np.isfinite(m0)
+        if depth < max_refine and bad.any():
+            idx = np.flatnonzero(bad)
+            refined += len(idx)
+            qa, pa, ma = advance(qq[idx], pp[idx], m0[idx], h / 2, depth + 1)
+            qb, pb, mb = advance(qa, pa, ma[1], h / 2, depth + 1)
+            qn[idx], pn[idx] = qb, pb
+            step_min[idx] = np.minimum(ma[0], mb[0])
+            mn[idx] = mb[1]
+        return qn, pn, (step_min, mn)
+
+    def levels(qq, pp, m0):
+        """Substep level per run: 2^level substeps so that h <= 0.2 margin / max(closing
+        speed, sqrt(2 k) ) (the local barrier stiffness is ~2k / margin^2)."""
+        v = pp[..., pj, :] - pp[..., pi, :]
+        vmax = np.sqrt(np.einsum("...k,...k->...", v, v)).max(axis=-1) if len(pi) else 0.0
+        rate = np.maximum(vmax, stiff) / np.maximum(m0, floor)
+        n_sub = dt_s * rate / 0.2
+        lv = np.ceil(np.log2(np.maximum(n_sub, 1.0)))
+        return np.clip(lv, 0, max_refine).astype(int)
+
+    def guarded_step(qq, pp, m0):
+        nonlocal refined
+        lv = levels(qq, pp, m0) if len(pi) else np.zeros(len(qq), int)
+        easy = lv == 0
+        if easy.all():
+            return advance(qq, pp, m0, dt_s, 0)
+        qn, pn = qq.copy(), pp.copy()
+        smin, mn = m0.copy(), m0.copy()
+        if easy.any():
+            idx = np.flatnonzero(easy)
+            a, b, (c1, c2) = advance(qq[idx], pp[idx], m0[idx], dt_s, 0)
+            qn[idx], pn[idx], smin[idx], mn[idx] = a, b, c1, c2
+        for level in np.unique(lv[~easy]):
+            idx = np.flatnonzero(lv == level)
+            refined += len(idx)
+            a, b, m_i = qq[idx], pp[idx], m0[idx]
+            s_i = m_i.copy()
+            for _ in range(2**level):
+                a, b, (c1, m_i) = advance(a, b, m_i, dt_s / 2**level, level)
+                s_i = np.minimum(s_i, c1)
+            qn[idx], pn[idx], smin[idx], mn[idx] = a, b, s_i, m_i
+        return qn, pn, (smin, mn)
+
+    steps = int(round(duration_s / dt_s))
+    r0, m_all0 = margins(q)
+    m_now = m_all0.min(axis=-1) if m_all0.shape[-1] else np.full(R, np.inf)
+    min_margin = m_now.copy()
+
+    def check(qq: np.ndarray, rr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        dist_ok = np.all(np.abs(rr[:, e_pair] - d) <= distance_tol * d, axis=-1)
+        al = _volumes(spec, qq)
+        vol_ok = np.all(np.abs(al - a_star) <= volume_tol * np.abs(a_star), axis=-1)
+        return dist_ok, vol_ok, al
+
+    dist_ok, vol_ok, _ = check(q, r0)
+    ok_since = np.where(dist_ok & vol_ok, 0.0, np.nan)
+
+    rec: dict[str, list] = {k: [] for k in ("t", "q", "p", "u", "d", "v", "m")}
+
+    def record(step: int, qq: np.ndarray, pp: np.ndarray, rr: np.ndarray, mm: np.ndarray):
+        k = record_run
+        rec["t"].append(step * dt_s)
+        rec["q"].append(qq[k].copy())
+        rec["p"].append(pp[k].copy())
+        rec["u"].append(accel(qq[k : k + 1], pp[k : k + 1])[0])
+        rec["d"].append(rr[k, e_pair].copy())
+        rec["v"].append(_volumes(spec, qq[k]))
+        rec["m"].append(float(mm[k]))
+
+    if record_run is not None:
+        record(0, q, p, r0, m_now)
+    report_every = max(1, steps // 100)
+    for step in range(1, steps + 1):
+        q, p, (smin, m_now) = guarded_step(q, p, m_now)
+        np.minimum(min_margin, smin, out=min_margin)
+        rr, _ = margins(q)
+        dist_ok, vol_ok, _ = check(q, rr)
+        good = dist_ok & vol_ok
+        ok_since = np.where(good, np.where(np.isnan(ok_since), step * dt_s, ok_since), np.nan)
+        if record_run is not None and (step % record_every == 0 or step == steps):
+            record(step, q, p, rr, m_now)
+        if progress is not None and (step % report_every == 0 or step == steps):
+            progress(step, steps)
+
+    rr, _ = margins(q)
+    dist_ok, vol_ok, al = check(q, rr)
+    sign_ok = np.all(al * a_star > 0, axis=-1)
+    converged = dist_ok & vol_ok
+    dist_err = np.abs(rr[:, e_pair] - d).max(axis=-1) if len(d) else np.zeros(R)
+    vol_err = np.abs(al - a_star).max(axis=-1) if len(a_star) else np.zeros(R)
+    traj = None
+    if record_run is not None:
+        traj = Trajectory(
+            run=int(record_run),
+            t_s=np.array(rec["t"]),
+            q_m=np.array(rec["q"]),
+            p_mps=np.array(rec["p"]),
+            u_mps2=np.array(rec["u"]),
+            distances_m=np.array(rec["d"]).reshape(len(rec["t"]), -1),
+            volumes_m3=np.array(rec["v"]).reshape(len(rec["t"]), -1),
+            min_margin_m=np.array(rec["m"]),
+        )
+    return BatchResult(
+        duration_s=steps * dt_s,
+        dt_s=dt_s,
+        converged=converged,
+        convergence_time_s=np.where(converged, ok_since, np.nan),
+        wrong_orientation=dist_ok & ~sign_ok,
+        collision=min_margin <= 0.0,
+        min_margin_m=min_margin,
+        final_max_distance_error_m=dist_err,
+        final_max_volume_error_m3=vol_err,
+        final_volume_sign_ok=sign_ok,
+        final_speed_mps=np.linalg.norm(p, axis=-1).max(axis=-1),
+        final_q_m=q,
+        final_p_mps=p,
+        refined_steps=refined,
+        trajectory=traj,
+    )
+
+
+# ------------------------------------------------------------ initial conditions
+def random_starts(
+    spec: FormationSpec,
+    runs: int,
+    seed: int = 0,
+    half_width_m: float = 3.0,
+    center_m: np.ndarray | None = None,
+    min_gap_m: float = 0.1,
+    max_tries: int = 1000,
+) -> np.ndarray:
+    """(runs, N, 3) random starts, uniform in a cube of half-width ``half_width_m`` (S1).
+
+    Every pair is more than c_ij + ``min_gap_m`` apart. Seeded (numpy default_rng(seed)).
+    ``center_m`` defaults to the target centroid (or the origin without a target).
+    """
+    rng = np.random.default_rng(seed)
+    n = spec.n
+    if center_m is None:
+        center_m = (
+            np.zeros(3) if spec.target_enu_m is None else np.asarray(spec.target_enu_m).mean(0)
+        )
+    pi, pj, pc, _ = _pair_tables(spec)
+    out = np.empty((runs, n, 3))
+    todo = np.arange(runs)
+    for _ in range(max_tries):
+        if len(todo) == 0:
+            return out
+        cand = rng.uniform(-half_width_m, half_width_m, (len(todo), n, 3)) + center_m
+        r = np.linalg.norm(cand[:, pj] - cand[:, pi], axis=-1)
+        ok = np.all(r > pc + min_gap_m, axis=-1)
+        out[todo[ok]] = cand[ok]
+        todo = todo[~ok]
+    raise ValueError(
+        f"could not place {n} agents {min_gap_m} m clear of each other in a cube of half-width "
+        f"{half_width_m} m; use a larger half_width_m"
+    )
+
+
+def mirror_start(
+    spec: FormationSpec,
+    runs: int = 1,
+    seed: int = 0,
+    perturbation_m: float = 0.01,
+    normal: tuple[float, float, float] = (0.0, 0.0, 1.0),
+) -> np.ndarray:
+    """(runs, N, 3) mirror images of the target (every distance right, every sign wrong).
+
+    The target (``spec.target_enu_m``, or a realisation of the constraints) is reflected
+    through the plane through its centroid with the given ``normal``; then a seeded Gaussian
+    perturbation of standard deviation ``perturbation_m`` per coordinate is added (an exactly
+    symmetric mirrored start sits on a saddle, RECONSTRUCTION S2; 0 gives the exact mirror).
+    """
+    if spec.target_enu_m is not None:
+        x = np.asarray(spec.target_enu_m, float)
+    else:
+        from .validation import realise
+
+        x = realise(spec)
+        if x is None:
+            raise ValueError("the constraints have no 3-D realisation to mirror")
+    nrm = np.asarray(normal, float)
+    nrm = nrm / np.linalg.norm(nrm)
+    cen = x.mean(axis=0)
+    y = x - 2.0 * ((x - cen) @ nrm)[:, None] * nrm
+    rng = np.random.default_rng(seed)
+    return y[None] + rng.normal(0.0, perturbation_m, (runs, spec.n, 3))
