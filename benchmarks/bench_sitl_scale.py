@@ -1,0 +1,204 @@
+"""How many agents `sim-bridge fly` flies in real time on this machine.
+
+For each agent count N it writes a scaled mission (the N points of a regular tetrahedral lattice,
+edge 2 m, nearest to the first tetrahedron's centre; edges = lattice neighbours, volumes "auto";
+starts = the target shape lifted 3 m plus a 0.15 m random perturbation), runs
+``sim-bridge fly`` on it, samples the CPU time of every process the run started (from
+``/proc/<pid>/stat``, PIDs from the run's ``pids.json``) and reads ``report.json``.
+
+"Real time" means: the run succeeded, every agent's control loop held >= 95 % of the nominal rate
+and every agent's neighbour-age p99 stayed under 100 ms.
+
+Run:  python benchmarks/bench_sitl_scale.py --agents 4 8 12 16 [--vehicles-in-one-process]
+Loopback only. Default ports: emulator instances from 12, Zenoh ports from 17740.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+D = 2.0
+
+
+def lattice(n: int) -> np.ndarray:
+    """``n`` points of the tetrahedral (FCC) lattice with edge ``D``, nearest to the centre of
+    the first tetrahedron, layers z >= 0; (n, 3) ENU m."""
+    a1 = np.array([D, 0.0, 0.0])
+    a2 = np.array([D / 2, D * math.sqrt(3) / 2, 0.0])
+    a3 = np.array([D / 2, D / (2 * math.sqrt(3)), D * math.sqrt(2.0 / 3.0)])
+    pts = [i * a1 + j * a2 + k * a3 for i, j, k in itertools.product(range(-4, 5), range(-4, 5),
+                                                                       range(0, 4))]  # fmt: skip
+    pts = np.array(pts)
+    centre = (np.zeros(3) + a1 + a2 + a3) / 4.0
+    order = np.argsort(np.linalg.norm(pts - centre, axis=1) + 1e-9 * np.arange(len(pts)))
+    return pts[order[:n]]
+
+
+def mission_toml(n: int, rate_hz: float, hold_s: float, seed: int = 0) -> str:
+    """A mission of ``n`` agents on the lattice (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    shape = lattice(n)
+    shape -= shape.mean(axis=0) * np.array([1.0, 1.0, 0.0])
+    starts = shape + np.array([0.0, 0.0, 3.0]) + rng.uniform(-0.15, 0.15, shape.shape)
+    edges = [
+        (i + 1, j + 1)
+        for i, j in itertools.combinations(range(n), 2)
+        if abs(np.linalg.norm(shape[i] - shape[j]) - D) < 1e-6
+    ]
+    lines = [
+        "[mission]",
+        f'name = "lattice{n}"',
+        f"rate_hz = {rate_hz}",
+        "duration_s = 60.0",
+        "[phases]",
+        f"hold_s = {hold_s}",
+        "[[agents]]",
+    ]
+    lines = lines[:-1]
+    for k in range(n):
+        lines += [
+            "[[agents]]",
+            f"id = {k + 1}",
+            "diameter_m = 0.5",
+            "start = [" + ", ".join(f"{v:.4f}" for v in starts[k]) + "]",
+        ]
+    shape_items = ", ".join(
+        f'"{k + 1}" = [' + ", ".join(f"{v:.7f}" for v in shape[k]) + "]" for k in range(n)
+    )
+    lines += [
+        "[formation]",
+        f"shape = {{ {shape_items} }}",
+        "edges = [" + ", ".join(f"[{i}, {j}]" for i, j in edges) + "]",
+        'volumes = "auto"',
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def cpu_s(pid: int) -> float | None:
+    """utime + stime of ``pid`` in seconds (None if gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / CLK_TCK
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def machine_busy() -> tuple[float, float]:
+    """(busy jiffies, total jiffies) from /proc/stat."""
+    with open("/proc/stat") as f:
+        v = [int(x) for x in f.readline().split()[1:]]
+    idle = v[3] + v[4]
+    return float(sum(v) - idle), float(sum(v))
+
+
+def run_one(n: int, args: argparse.Namespace, work: Path) -> dict:
+    mission = work / f"lattice{n}.toml"
+    mission.write_text(mission_toml(n, args.rate_hz, args.hold_s))
+    out = work / f"run{n}"
+    cmd = [
+        sys.executable, "-m", "sim_bridge", "fly", str(mission), "--out", str(out),
+        "--instance-base", str(args.instance_base), "--zenoh-base-port", str(args.zenoh_base_port),
+        "--no-progress", "--no-plots",
+    ]  # fmt: skip
+    if args.vehicles_in_one_process:
+        cmd.append("--vehicles-in-one-process")
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    b0, t0 = machine_busy()
+    w0 = time.monotonic()
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    cpu: dict[int, float] = {}
+    roles: dict[int, str] = {}
+    while proc.poll() is None:
+        try:
+            for p in json.loads((out / "pids.json").read_text())["processes"]:
+                c = cpu_s(p["pid"])
+                roles[p["pid"]] = p["role"]
+                if c is not None:
+                    cpu[p["pid"]] = c
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.5)
+    stdout, stderr = proc.communicate()
+    wall = time.monotonic() - w0
+    b1, t1 = machine_busy()
+    try:
+        rep = json.loads((out / "report.json").read_text())
+    except (OSError, ValueError):
+        return {"agents": n, "ok": False, "reason": (stderr or stdout).strip()[-300:]}
+    per = rep["per_agent"].values()
+    rates = [a["control_rate_hz"] for a in per if a.get("control_rate_hz") is not None]
+    ages = [a["neighbour_age_ms_p99"] for a in per if a.get("neighbour_age_ms_p99") is not None]
+    by_role: dict[str, list[float]] = {}
+    for pid, c in cpu.items():
+        by_role.setdefault(roles[pid], []).append(c)
+    flight = rep.get("flight_duration_s") or wall
+    res = {
+        "agents": n,
+        "success": rep["success"],
+        "reason": rep["reason"],
+        "converged": rep["converged"],
+        "min_rate_hz": min(rates) if rates else None,
+        "rate_fraction": (min(rates) / args.rate_hz) if rates else None,
+        "max_nbr_age_p99_ms": max(ages) if ages else None,
+        "wall_s": round(wall, 1),
+        "machine_cpu_busy": round((b1 - b0) / max(t1 - t0, 1.0), 3),
+        "cpu_per_process_pct": {
+            role: round(100.0 * float(np.mean(v)) / flight, 1) for role, v in by_role.items()
+        },
+    }
+    res["real_time"] = bool(
+        rep["success"]
+        and res["rate_fraction"] is not None
+        and res["rate_fraction"] >= 0.95
+        and res["max_nbr_age_p99_ms"] is not None
+        and res["max_nbr_age_p99_ms"] < 100.0
+        and len(rates) == n
+    )
+    return res
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--agents", type=int, nargs="+", default=[4, 8, 12, 16])
+    ap.add_argument("--rate-hz", type=float, default=50.0)
+    ap.add_argument("--hold-s", type=float, default=15.0)
+    ap.add_argument("--instance-base", type=int, default=12)
+    ap.add_argument("--zenoh-base-port", type=int, default=17740)
+    ap.add_argument("--vehicles-in-one-process", action="store_true")
+    ap.add_argument("--keep", type=Path, default=None, help="keep the runs in this directory")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(prefix="bench_sitl_") as tmp:
+        work = args.keep or Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        print(f"{'N':>3} {'ok':>5} {'rt':>5} {'min Hz':>7} {'age p99':>8} {'cpu':>5}  "
+              "cpu % per process (mean, of one core)  reason")  # fmt: skip
+        for n in args.agents:
+            r = run_one(n, args, work)
+            print(
+                f"{n:>3} {str(r.get('success')):>5} {str(r.get('real_time')):>5} "
+                f"{r.get('min_rate_hz') or 0:7.1f} {r.get('max_nbr_age_p99_ms') or 0:8.1f} "
+                f"{r.get('machine_cpu_busy', 0):5.2f}  {r.get('cpu_per_process_pct')}  "
+                f"{r.get('reason')}",
+                flush=True,
+            )
+            print("   " + json.dumps(r), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
