@@ -1,6 +1,7 @@
 """`sim-bridge fly` end to end: real emulated vehicles, real companions, real Zenoh and MAVLink.
 
-Slow (multi-process). Ports: emulator instances 12-19, Zenoh 17700-17799 only.
+The flights are slow (multi-process); the option and mission checks at the end are fast.
+Ports: emulator instances 12-19, Zenoh 17700-17799 only.
 """
 
 from __future__ import annotations
@@ -15,8 +16,6 @@ from pathlib import Path
 
 import pytest
 from conftest import REPO_ROOT, cli_command, cli_env, run_cli
-
-pytestmark = pytest.mark.slow
 
 INSTANCE_BASE = 12
 
@@ -92,6 +91,7 @@ def check_success(report: dict, n_agents: int, autopilot: str, rate_hz: float) -
         assert isinstance(fig["events"], dict)
 
 
+@pytest.mark.slow
 def test_paper_tetrahedron_px4_flies_to_success(tmp_path: Path) -> None:
     out = tmp_path / "run"
     res = run_cli("sim-bridge", *fly_args("configs/paper_tetrahedron.toml", out, 17700),
@@ -122,6 +122,7 @@ def test_paper_tetrahedron_px4_flies_to_success(tmp_path: Path) -> None:
 ARDUPILOT_MISSION = "configs/bipyramid5.toml"
 
 
+@pytest.mark.slow
 def test_other_mission_ardupilot_flies_to_success(tmp_path: Path) -> None:
     import tomllib
 
@@ -136,6 +137,7 @@ def test_other_mission_ardupilot_flies_to_success(tmp_path: Path) -> None:
     assert_nothing_left(out, 2 * n)
 
 
+@pytest.mark.slow
 def test_companion_that_cannot_start_fails_the_run_with_its_reason(tmp_path: Path) -> None:
     """Agent 1's Zenoh listen port is taken: its companion cannot open the mesh and exits;
     the run stops everything, exits non-zero, names the agent, and still writes the report."""
@@ -160,6 +162,7 @@ def test_companion_that_cannot_start_fails_the_run_with_its_reason(tmp_path: Pat
     assert_nothing_left(out, 8)
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_everything(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = subprocess.Popen(
@@ -188,3 +191,39 @@ def test_ctrl_c_stops_everything(tmp_path: Path) -> None:
     report = json.loads((out / "report.json").read_text())
     assert report["success"] is False and report["reason"] == "interrupted by SIGINT"
     assert_nothing_left(out, 8)
+
+
+# ------------------------------------------------------------------ fast: input checks, homes
+
+
+def test_bad_mission_file_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[mission]\nname = "x"\nrate_hz = "fast"\n')
+    res = run_cli("sim-bridge", "fly", str(bad), "--out", str(tmp_path / "run"), timeout=60)
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(bad) in lines[0] and "Traceback" not in res.stderr
+    assert not (tmp_path / "run").exists()  # nothing started
+    res = run_cli("sim-bridge", "fly", str(tmp_path / "missing.toml"), timeout=60)
+    assert res.returncode == 2 and "missing.toml" in res.stderr
+
+
+def test_instance_range_is_checked(tmp_path: Path) -> None:
+    res = run_cli("sim-bridge", "fly", "configs/paper_tetrahedron.toml", "--instance-base", "37",
+                  "--out", str(tmp_path / "run"), timeout=60)  # fmt: skip
+    assert res.returncode == 2 and "--instance-base 37" in res.stderr
+
+
+def test_vehicle_homes_are_the_spawn_points_about_the_origin() -> None:
+    from companion.config import load_mission
+    from companion.vehicle.frames import geodetic_to_enu
+    from sim_bridge.launcher import default_timeout_s, vehicle_homes
+
+    m = load_mission(REPO_ROOT / "configs/paper_tetrahedron.toml")
+    homes = vehicle_homes(m)
+    assert len(homes) == len(m.agents)
+    for (lat, lon, alt), agent in zip(homes, m.agents, strict=True):
+        back = geodetic_to_enu(lat, lon, alt, m.mission.origin)
+        assert back == pytest.approx(agent.spawn, abs=1e-3)
+    p = m.phases
+    assert default_timeout_s(m) > m.mission.duration_s + p.hold_s + p.land_timeout_s
