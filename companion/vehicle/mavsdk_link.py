@@ -24,6 +24,7 @@ Design:
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import threading
 import time
@@ -43,7 +44,29 @@ from companion.vehicle.frames import (
 )
 from companion.vehicle.link import LinkError, LinkLost, OffboardLost, Telemetry, parse_udp_url
 
-__all__ = ["MavsdkLink"]
+__all__ = ["MavsdkLink", "route_mavsdk_logs"]
+
+_log = logging.getLogger("mavsdk")
+_routed = False
+
+
+def route_mavsdk_logs() -> None:
+    """Send libcmavsdk's own log lines to the Python logger ``"mavsdk"`` instead of stdout
+    (debug/info/warn/error -> the same logging levels). Idempotent; process-wide."""
+    global _routed
+    if _routed:
+        return
+    from mavsdk import log_subscribe
+
+    levels = (logging.DEBUG, logging.INFO, logging.WARNING, logging.ERROR)
+
+    def forward(level: Any, message: str, _file: str | None, _line: int) -> bool:
+        _log.log(levels[min(int(level), 3)], "%s", message)
+        return True  # suppress MAVSDK's default printing
+
+    log_subscribe(forward)
+    _routed = True
+
 
 T = TypeVar("T")
 
@@ -163,6 +186,7 @@ class MavsdkLink:
 
         if self._mavsdk is not None:
             raise LinkError("connect: already connected")
+        route_mavsdk_logs()
         cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         self._mavsdk = Mavsdk(cfg)
         try:
