@@ -1,5 +1,6 @@
 """The paper's formation mathematics: pure numpy, no I/O, no clock (RECONSTRUCTION E1-E16)."""
 
+from .batch import BatchResult, Trajectory, mirror_start, random_starts, simulate
 from .law import (
     SEPARATION_AXIS,
     ControlTerms,
@@ -13,24 +14,33 @@ from .law import (
     volume_slope,
 )
 from .spec import VOLUME_POTENTIALS, FormationSpec, Gains, SpecError
+from .validation import ValidationReport, realise, validate
 from .volume import regular_tetrahedron_volume, signed_volume, volume_gradients
 
 __all__ = [
+    "BatchResult",
+    "Trajectory",
+    "mirror_start",
+    "random_starts",
+    "simulate",
     "SEPARATION_AXIS",
     "VOLUME_POTENTIALS",
     "ControlTerms",
     "FormationSpec",
     "Gains",
     "SpecError",
+    "ValidationReport",
     "agent_control",
     "all_control_parts",
     "all_controls",
     "clip_norm",
     "potential",
+    "realise",
     "regular_tetrahedron_volume",
     "saturate",
     "saturate_parts",
     "signed_volume",
+    "validate",
     "volume_gradients",
     "volume_slope",
 ]

@@ -6,7 +6,7 @@ tuples with desired signed volumes alpha* (m^3, right-handed ENU frame), and the
 radius R_ij of the non-neighbour repulsion. Build one with :meth:`FormationSpec.from_shape`
 (target coordinates) or :meth:`FormationSpec.from_constraints` (explicit d_ij and alpha*);
 structural mistakes raise :class:`SpecError` (one line), geometric ones are reported by
-:func:`companion.formation.validation.validate`.
+:func:`validate` (re-exported from :mod:`companion.formation.validation`).
 """
 
 from __future__ import annotations
@@ -416,3 +416,10 @@ def _repulsion(
             )
         rr = np.maximum(rr, rr.T)
     return np.where(non, rr, 0.0)
+
+
+def validate(spec: FormationSpec, gains: Gains | None = None):  # noqa: ANN201
+    """Validate ``spec`` with ``gains``; see :func:`companion.formation.validation.validate`."""
+    from .validation import validate as _validate
+
+    return _validate(spec, gains)

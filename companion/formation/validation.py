@@ -1,0 +1,522 @@
+"""Validation of a formation and its gains: precise one-line errors, warnings and notes.
+
+Errors name the agents/edge involved and the fix; a caller (the mission loader) prefixes the
+file and field. Geometry in metres, volumes in m^3. Checks (RECONSTRUCTION references):
+gains; d_ij > c_ij (E5); non-neighbour R_ij (E8, A2); connectivity (A1); triangle
+inequalities and a least-squares 3-D realisation of the distances (A3); volume tuples
+(degenerate, Cayley-Menger consistency with their six distances, joint realisability);
+rigidity (rank of the rigidity matrix extended by the volume rows, at a generic
+configuration, must be 3N-6); warnings for d/c < sqrt(3) (7.2) and k_v/k_a below the known
+spurious-minimum threshold (7.2); notes when more than one shape can satisfy the constraints
+(5.2, 7.4).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .spec import DEGENERATE_FRACTION, VOLUME_POTENTIALS, FormationSpec, Gains
+from .volume import cayley_menger_volume_sq, regular_tetrahedron_volume, signed_volume
+
+#: Known k_v/k_a thresholds for the regular K4 tetrahedron with d = 2 m, quadratic V
+#: (RECONSTRUCTION 7.2): {d/c: threshold}. A spurious stable minimum exists below them.
+QUADRATIC_THRESHOLDS_D2 = {2.0: 1.286, 4.0: 0.329}
+#: Known k_v (k_a = 1) thresholds for the pseudo-Huber V at d = 2 m, d/c = 2: {delta: threshold}.
+HUBER_THRESHOLDS_D2_DC2 = {0.5: 7.91, 1.0: 4.54, 2.0: 3.18}
+
+SQRT3 = float(np.sqrt(3.0))
+#: A least-squares realisation counts as exact when every distance residual (and volume
+#: residual / d_max^2) is below this fraction of the largest d_ij: tolerant of constraints
+#: typed with 4 significant digits, strict enough to catch real contradictions (2 mm at 2 m).
+REALISE_TOL = 1e-3
+
+
+@dataclass
+class ValidationReport:
+    """Outcome of :func:`validate`. ``ok`` iff there is no error."""
+
+    errors: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    rigid: bool = False
+    realisable: bool = False
+    unique_shape_note: str | None = None
+    rigidity_rank: int = 0
+    rigidity_required: int = 0
+    spurious_threshold: float | None = None  # known/interpolated k_v/k_a threshold, if any
+    realisation_enu_m: np.ndarray | None = None
+
+    @property
+    def ok(self) -> bool:
+        """True when there are no errors (warnings and notes allowed)."""
+        return not self.errors
+
+
+def _lbl(spec: FormationSpec, *idx: int) -> str:
+    return "(" + ", ".join(str(spec.ids[i]) for i in idx) + ")"
+
+
+def required_rank(n: int) -> int:
+    """Rank of the rigidity matrix of a rigid framework of n points in 3-D."""
+    return {1: 0, 2: 1}.get(n, 3 * n - 6)
+
+
+def rigidity_matrix(spec: FormationSpec, x: np.ndarray, volumes: bool = True) -> np.ndarray:
+    """Rows: d(r_e^2)/dx for every edge, and (optionally) d(alpha_s)/dx for every tuple."""
+    n = spec.n
+    rows = []
+    for i, j in spec.edges:
+        row = np.zeros((n, 3))
+        row[i] = x[i] - x[j]
+        row[j] = x[j] - x[i]
+        rows.append(row.ravel())
+    if volumes:
+        from .volume import volume_gradients
+
+        for t in spec.volumes:
+            g = volume_gradients(*(x[v] for v in t))
+            row = np.zeros((n, 3))
+            for v, gv in zip(t, g, strict=True):
+                row[v] += gv
+            rows.append(row.ravel())
+    return np.array(rows).reshape(-1, 3 * n)
+
+
+def _generic_rank(spec: FormationSpec, volumes: bool, extra: tuple[int, int] | None = None) -> int:
+    rng = np.random.default_rng(12345)
+    best = 0
+    for _ in range(3):
+        x = rng.normal(size=(spec.n, 3))
+        m = rigidity_matrix(spec, x, volumes)
+        if extra is not None:
+            i, j = extra
+            row = np.zeros((spec.n, 3))
+            row[i], row[j] = x[i] - x[j], x[j] - x[i]
+            m = np.vstack([m, row.ravel()])
+        best = max(best, int(np.linalg.matrix_rank(m, tol=1e-8)) if m.size else 0)
+    return best
+
+
+def _components(spec: FormationSpec) -> list[list[int]]:
+    seen = [-1] * spec.n
+    comps: list[list[int]] = []
+    for s in range(spec.n):
+        if seen[s] >= 0:
+            continue
+        stack, comp = [s], []
+        seen[s] = len(comps)
+        while stack:
+            a = stack.pop()
+            comp.append(a)
+            for b in spec.neighbours(a):
+                if seen[b] < 0:
+                    seen[b] = len(comps)
+                    stack.append(int(b))
+        comps.append(sorted(comp))
+    return comps
+
+
+def _mds(dist: np.ndarray) -> np.ndarray:
+    n = len(dist)
+    J = np.eye(n) - 1.0 / n
+    G = -0.5 * J @ (dist**2) @ J
+    w, v = np.linalg.eigh(G)
+    w, v = w[::-1][:3], v[:, ::-1][:, :3]
+    x = v * np.sqrt(np.maximum(w, 0.0))
+    if x.shape[1] < 3:
+        x = np.hstack([x, np.zeros((n, 3 - x.shape[1]))])
+    return x
+
+
+def _shortest_paths(spec: FormationSpec) -> np.ndarray:
+    D = np.where(spec.is_edge, spec.desired_distance_m, np.inf)
+    np.fill_diagonal(D, 0.0)
+    for k in range(spec.n):
+        D = np.minimum(D, D[:, k : k + 1] + D[k : k + 1, :])
+    finite = np.isfinite(D)
+    return np.where(finite, D, D[finite].max() if finite.any() else 1.0)
+
+
+def _residuals(spec, x, scale, volumes):
+    ei, ej = spec.edges[:, 0], spec.edges[:, 1]
+    diff = x[ej] - x[ei]
+    r = np.linalg.norm(diff, axis=1)
+    res = [r - spec.distances_m]
+    jac = np.zeros((len(ei), spec.n, 3))
+    u = diff / np.maximum(r, 1e-12)[:, None]
+    jac[np.arange(len(ei)), ei] = -u
+    jac[np.arange(len(ei)), ej] = u
+    jacs = [jac.reshape(len(ei), -1)]
+    if volumes and len(spec.volumes):
+        from .volume import volume_gradients
+
+        vj = np.zeros((len(spec.volumes), spec.n, 3))
+        al = []
+        for k, t in enumerate(spec.volumes):
+            pts = [x[v] for v in t]
+            al.append(float(signed_volume(*pts)))
+            for v, gv in zip(t, volume_gradients(*pts), strict=True):
+                vj[k, v] += gv / scale**2
+        res.append((np.array(al) - spec.volumes_m3) / scale**2)
+        jacs.append(vj.reshape(len(spec.volumes), -1))
+    return np.concatenate(res), np.vstack(jacs)
+
+
+def _lm(spec, x0, scale, volumes, iters=200):
+    x = x0.copy()
+    res, J = _residuals(spec, x, scale, volumes)
+    cost = float(res @ res)
+    lam = 1e-3
+    for _ in range(iters):
+        if cost < 1e-24 * scale**2:
+            break
+        A = J.T @ J
+        g = J.T @ res
+        step = np.linalg.solve(A + lam * (np.diag(np.diag(A)) + 1e-9 * np.eye(len(A))), -g)
+        xn = x + step.reshape(x.shape)
+        rn, Jn = _residuals(spec, xn, scale, volumes)
+        cn = float(rn @ rn)
+        if cn < cost:
+            x, res, J, cost = xn, rn, Jn, cn
+            lam = max(lam / 3.0, 1e-12)
+        else:
+            lam *= 4.0
+            if lam > 1e12:
+                break
+    return x, res
+
+
+def realise(
+    spec: FormationSpec, volumes: bool = True, tol: float = 1e-3, seed: int = 0
+) -> np.ndarray | None:
+    """A configuration (N, 3) ENU m meeting every distance (and volume) to ``tol`` relative,
+    or None if none was found (least squares from an MDS start plus seeded restarts).
+
+    Returns ``spec.target_enu_m`` when the spec has a target shape.
+    """
+    if spec.target_enu_m is not None:
+        return np.array(spec.target_enu_m, float)
+    x, res = _best_embedding(spec, volumes, seed)
+    scale = float(np.max(spec.distances_m)) if len(spec.distances_m) else 1.0
+    return x if np.max(np.abs(res), initial=0.0) <= tol * scale else None
+
+
+def _best_embedding(spec: FormationSpec, volumes: bool, seed: int = 0):
+    scale = float(np.max(spec.distances_m)) if len(spec.distances_m) else 1.0
+    rng = np.random.default_rng(seed)
+    x0 = _mds(_shortest_paths(spec)) + 1e-3 * scale * rng.normal(size=(spec.n, 3))
+    best = None
+    for attempt in range(12):
+        start = x0 if attempt == 0 else rng.normal(scale=scale, size=(spec.n, 3))
+        x, res = _lm(spec, start, scale, volumes)
+        worst = float(np.max(np.abs(res), initial=0.0))
+        if best is None or worst < best[2]:
+            best = (x, res, worst)
+        if worst <= 1e-9 * scale:
+            break
+    return best[0], best[1]
+
+
+def _spurious_threshold(spec: FormationSpec, gains: Gains) -> tuple[float | None, str]:
+    """(threshold on k_v/k_a, explanation) for a regular K4 target, else (None, why unknown)."""
+    unknown = (
+        "the spurious-minimum threshold of k_v/k_a is only known for a regular 4-agent "
+        "tetrahedron (RECONSTRUCTION 7.2); it is unknown for this formation"
+    )
+    if spec.n != 4 or len(spec.edges) != 6 or len(spec.volumes) != 1:
+        return None, unknown
+    d = spec.distances_m
+    c = spec.collision_distance_m[spec.edges[:, 0], spec.edges[:, 1]]
+    if np.ptp(d) > 0.01 * d.mean() or np.ptp(c) > 0.01 * c.mean():
+        return None, unknown
+    dm, cm = float(d.mean()), float(c.mean())
+    ratio = dm / cm if cm > 0 else np.inf
+    scale = (2.0 / dm) ** 6  # V scales as d^6 while phi is scale-free (exact scaling)
+    if gains.volume_potential == "quadratic":
+        lo, hi = 2.0, 4.0
+        if abs(ratio - lo) < 0.01 * lo:
+            return QUADRATIC_THRESHOLDS_D2[lo] * scale, "known (d/c = 2)"
+        if abs(ratio - hi) < 0.01 * hi:
+            return QUADRATIC_THRESHOLDS_D2[hi] * scale, "known (d/c = 4)"
+        if lo < ratio < hi:
+            a, b = np.log(QUADRATIC_THRESHOLDS_D2[lo]), np.log(QUADRATIC_THRESHOLDS_D2[hi])
+            th = float(np.exp(a + (b - a) * (ratio - lo) / (hi - lo)))
+            return th * scale, f"interpolated between d/c = 2 and 4 (d/c = {ratio:.3g})"
+        return None, (
+            f"the spurious-minimum threshold is known only for d/c in [2, 4] "
+            f"(RECONSTRUCTION 7.2); unknown for d/c = {ratio:.3g}"
+        )
+    if abs(ratio - 2.0) < 0.02:
+        delta = gains.huber_delta_m3 * (2.0 / dm) ** 3
+        for dl, th in HUBER_THRESHOLDS_D2_DC2.items():
+            if abs(delta - dl) < 0.01 * dl:
+                return th * scale, f"known (pseudo-Huber, d/c = 2, delta = {dl:g} at d = 2)"
+    return None, (
+        "the pseudo-Huber spurious-minimum threshold is known only for d/c = 2 and "
+        "delta/d^3 in {0.5, 1, 2}/8 (RECONSTRUCTION 7.2); unknown here"
+    )
+
+
+def _check_gains(gains: Gains, rep: ValidationReport) -> None:
+    for name in ("k_a", "k_r", "k_v", "k_d", "huber_delta_m3", "barrier_epsilon_m"):
+        v = getattr(gains, name)
+        if not np.isfinite(v):
+            rep.errors.append(f"gain {name} = {v} is not finite; give a finite number")
+    if gains.k_a <= 0:
+        rep.errors.append(f"gain k_a = {gains.k_a:g} must be > 0 (edge potential gain)")
+    if gains.k_d <= 0:
+        rep.errors.append(f"gain k_d = {gains.k_d:g} must be > 0 (damping; E13 needs it)")
+    for name in ("k_r", "k_v"):
+        if getattr(gains, name) < 0:
+            rep.errors.append(f"gain {name} = {getattr(gains, name):g} must be >= 0")
+    if gains.volume_potential not in VOLUME_POTENTIALS:
+        rep.errors.append(
+            f"volume_potential {gains.volume_potential!r} unknown; use one of "
+            + " | ".join(repr(v) for v in VOLUME_POTENTIALS)
+        )
+    if gains.huber_delta_m3 <= 0:
+        rep.errors.append(f"huber_delta_m3 = {gains.huber_delta_m3:g} must be > 0")
+    if gains.barrier_epsilon_m <= 0:
+        rep.errors.append(
+            f"barrier_epsilon_m = {gains.barrier_epsilon_m:g} must be > 0 (the saturated "
+            "barrier force is its value at r = c + eps); use e.g. 0.01"
+        )
+
+
+def validate(spec: FormationSpec, gains: Gains | None = None) -> ValidationReport:
+    """Check ``spec`` and ``gains``; return errors, warnings and notes (one line each)."""
+    gains = gains or Gains()
+    rep = ValidationReport()
+    n = spec.n
+    _check_gains(gains, rep)
+    C = spec.collision_distance_m
+    if len(spec.edges) and (spec.edges.min() < 0 or spec.edges.max() >= n):
+        rep.errors.append(f"edge index out of range 0..{n - 1}; build specs with agent ids")
+        return rep
+    if len(spec.volumes) and (spec.volumes.min() < 0 or spec.volumes.max() >= n):
+        rep.errors.append(f"volume tuple index out of range 0..{n - 1}")
+        return rep
+
+    # --- edges: d > c, d/c
+    for e, (i, j) in enumerate(spec.edges):
+        d, c = float(spec.distances_m[e]), float(C[i, j])
+        if d <= c:
+            rep.errors.append(
+                f"edge {_lbl(spec, i, j)}: desired distance {d:g} m <= collision distance "
+                f"c = {c:g} m (mean of the two diameters); make d larger than {c:g} m or the "
+                "diameters smaller"
+            )
+        elif d < SQRT3 * c:
+            rep.warnings.append(
+                f"edge {_lbl(spec, i, j)}: d/c = {d / c:.3g} < sqrt(3): a vertex crossing the "
+                f"opposite face during an orientation flip passes within {d / SQRT3 - c:.3g} m "
+                "(RECONSTRUCTION 7.2); increase d or reduce the diameters"
+            )
+        elif gains.barrier_epsilon_m >= d - c:
+            rep.errors.append(
+                f"edge {_lbl(spec, i, j)}: barrier_epsilon_m = {gains.barrier_epsilon_m:g} m "
+                f">= d - c = {d - c:g} m; use a much smaller barrier_epsilon_m"
+            )
+
+    # --- non-neighbours
+    for i, j in itertools.combinations(range(n), 2):
+        if spec.is_edge[i, j]:
+            continue
+        R, c = float(spec.repulsion_range_m[i, j]), float(C[i, j])
+        if R == 0.0:
+            rep.warnings.append(
+                f"pair {_lbl(spec, i, j)}: no edge and no repulsion range, so nothing keeps "
+                "them apart (RECONSTRUCTION 7.5); set a repulsion range > c"
+            )
+        elif R <= c:
+            rep.errors.append(
+                f"pair {_lbl(spec, i, j)}: repulsion range R = {R:g} m <= collision distance "
+                f"c = {c:g} m; use R > {c:g} m (at most their distance in the formation)"
+            )
+        elif spec.target_enu_m is not None:
+            dt = float(np.linalg.norm(spec.target_enu_m[j] - spec.target_enu_m[i]))
+            if R > dt * (1 + 1e-9):
+                rep.warnings.append(
+                    f"pair {_lbl(spec, i, j)}: repulsion range R = {R:g} m exceeds their "
+                    f"distance {dt:.4g} m in the target shape, so the target is not an "
+                    "equilibrium (RECONSTRUCTION 7.5); use R <= that distance"
+                )
+
+    # --- connectivity
+    if n > 1:
+        comps = _components(spec)
+        if len(comps) > 1:
+            parts = " | ".join(",".join(str(spec.ids[v]) for v in c) for c in comps)
+            a, b = comps[0][0], comps[1][0]
+            rep.errors.append(
+                f"distance graph not connected: groups {parts} share no edge; add an edge "
+                f"between the groups, e.g. {_lbl(spec, a, b)}"
+            )
+
+    # --- triangle inequalities
+    D = spec.desired_distance_m
+    tri_bad = False
+    for i, j, k in itertools.combinations(range(n), 3):
+        if spec.is_edge[i, j] and spec.is_edge[j, k] and spec.is_edge[i, k]:
+            for (a, b), m in (((i, j), k), ((i, k), j), ((j, k), i)):
+                if D[a, b] > D[a, m] + D[m, b] + 1e-9:
+                    tri_bad = True
+                    rep.errors.append(
+                        f"edge {_lbl(spec, a, b)}: d = {D[a, b]:g} m exceeds "
+                        f"d{_lbl(spec, a, m)} + d{_lbl(spec, m, b)} = {D[a, m] + D[m, b]:g} m "
+                        "(triangle inequality): no shape has these distances; fix one of them"
+                    )
+
+    # --- volume tuples: degenerate and Cayley-Menger
+    vol_bad = False
+    dmax_all = float(np.max(spec.distances_m)) if len(spec.distances_m) else 1.0
+    missing_edge_tuples = []
+    for s, t in enumerate(spec.volumes):
+        a = float(spec.volumes_m3[s])
+        sub = [(u, v) for u, v in itertools.combinations(t, 2)]
+        known = [D[u, v] for u, v in sub if spec.is_edge[u, v]]
+        if spec.target_enu_m is not None:
+            x = spec.target_enu_m
+            longest = max(float(np.linalg.norm(x[u] - x[v])) for u, v in sub)
+        else:
+            longest = max(known) if known else dmax_all
+        ref = regular_tetrahedron_volume(longest)
+        if abs(a) < DEGENERATE_FRACTION * ref or abs(a) < 1e-9:
+            vol_bad = True
+            rep.errors.append(
+                f"volume tuple {spec.tuple_label(s)}: alpha* = {a:.4g} m^3 is (nearly) zero, "
+                "a degenerate coplanar tuple that cannot fix an orientation; use 4 agents "
+                "that are not coplanar in the formation, or drop the tuple"
+            )
+            continue
+        if len(known) == 6:
+            dm = D[np.ix_(t, t)].copy()
+            np.fill_diagonal(dm, 0.0)
+            v2 = cayley_menger_volume_sq(dm)
+            if v2 < -1e-9 * ref**2:
+                vol_bad = True
+                rep.errors.append(
+                    f"volume tuple {spec.tuple_label(s)}: its six distances cannot form a "
+                    "tetrahedron in 3-D (Cayley-Menger determinant < 0); fix those distances"
+                )
+                continue
+            v = float(np.sqrt(max(v2, 0.0)))
+            if abs(abs(a) - v) > 0.01 * max(v, 1e-12) + 1e-9:
+                vol_bad = True
+                sign = "+" if a > 0 else "-"
+                rep.errors.append(
+                    f"volume tuple {spec.tuple_label(s)}: |alpha*| = {abs(a):.6g} m^3 but its "
+                    f"six distances give a volume of {v:.6g} m^3 (Cayley-Menger); use "
+                    f"volume_m3 = {sign}{v:.6g} or change the distances"
+                )
+        else:
+            missing_edge_tuples.append(s)
+
+    # --- realisability (least squares), distances alone and with volumes
+    if spec.target_enu_m is not None:
+        rep.realisable = True
+        rep.realisation_enu_m = np.array(spec.target_enu_m, float)
+    elif not tri_bad and len(spec.edges):
+        x, res = _best_embedding(spec, volumes=False)
+        worst = int(np.argmax(np.abs(res)))
+        if abs(res[worst]) > REALISE_TOL * dmax_all:
+            rep.errors.append(
+                f"distances not realisable in 3-D: the best least-squares shape misses edge "
+                f"{spec.edge_label(worst)} by {abs(res[worst]):.3g} m; check the distances"
+            )
+        elif len(spec.volumes) and not vol_bad:
+            xv, resv = _best_embedding(spec, volumes=True)
+            worstv = float(np.max(np.abs(resv)))
+            if worstv > REALISE_TOL * dmax_all:
+                k = int(np.argmax(np.abs(resv[len(spec.edges) :]))) if len(resv) > len(
+                    spec.edges
+                ) else 0
+                rep.errors.append(
+                    "volume tuples contradict the distances: no 3-D shape meets them all "
+                    f"(worst: tuple {spec.tuple_label(k)}); check its volume_m3 and sign"
+                )
+            else:
+                rep.realisable = True
+                rep.realisation_enu_m = xv
+        else:
+            rep.realisable = not vol_bad
+            rep.realisation_enu_m = x
+
+    # --- rigidity
+    need = required_rank(n)
+    rep.rigidity_required = need
+    rank_d = _generic_rank(spec, volumes=False)
+    rank_v = _generic_rank(spec, volumes=True)
+    rep.rigidity_rank = rank_v
+    rep.rigid = rank_v >= need
+    if not rep.rigid:
+        hint = ""
+        for i, j in itertools.combinations(range(n), 2):
+            if not spec.is_edge[i, j] and _generic_rank(spec, True, (i, j)) > rank_v:
+                hint = f", e.g. {_lbl(spec, i, j)}"
+                break
+        rep.errors.append(
+            f"constraints not rigid in 3-D: rigidity matrix rank {rank_v} < 3N-6 = {need}, so "
+            f"the shape can deform at zero cost; add edges{hint}"
+        )
+    elif rank_d < need:
+        rep.notes.append(
+            f"the distance graph alone is not rigid (rank {rank_d} < {need}); the volume "
+            "tuples complete it, but distances plus volumes may still allow several shapes "
+            "(RECONSTRUCTION 5.2)"
+        )
+    if rep.rigid and rep.realisation_enu_m is not None and n >= 3:
+        rk = int(np.linalg.matrix_rank(rigidity_matrix(spec, rep.realisation_enu_m), tol=1e-8))
+        if rk < need:
+            rep.warnings.append(
+                f"the target shape is not infinitesimally rigid (rank {rk} < {need}, e.g. "
+                "coplanar or collinear agents): the formation is soft there; use a generic shape"
+            )
+
+    # --- uniqueness notes
+    uniq: list[str] = []
+    if n >= 4 and len(spec.volumes) == 0:
+        uniq.append(
+            "no volume tuple: the mirror image meets every distance, so the formation ends in "
+            "either chirality (RECONSTRUCTION 7.4); add a volume tuple"
+        )
+    for s in missing_edge_tuples:
+        miss = [
+            _lbl(spec, u, v) for u, v in itertools.combinations(spec.volumes[s], 2)
+            if not spec.is_edge[u, v]
+        ]
+        uniq.append(
+            f"volume tuple {spec.tuple_label(s)} lacks edge(s) {', '.join(miss)}: its "
+            "distances and alpha* admit more than one shape (RECONSTRUCTION 5.2); add the edges"
+        )
+    if len(spec.volumes) and n > 4:
+        inside = set(spec.volumes.ravel().tolist())
+        out = [spec.ids[i] for i in range(n) if i not in inside]
+        if out:
+            uniq.append(
+                f"agents {', '.join(map(str, out))} are in no volume tuple, so they may settle "
+                "in a mirrored or folded position (RECONSTRUCTION 5.3); add tuples with them"
+            )
+    rep.notes.extend(uniq)
+    rep.unique_shape_note = uniq[0] if uniq else None
+
+    # --- spurious minimum
+    if gains.k_v == 0.0:
+        if len(spec.volumes):
+            rep.notes.append("k_v = 0: the volume terms are off, orientation is not controlled")
+    elif len(spec.volumes):
+        th, why = _spurious_threshold(spec, gains)
+        rep.spurious_threshold = th
+        ratio = gains.k_v / gains.k_a if gains.k_a > 0 else np.inf
+        if th is None:
+            rep.notes.append(why)
+        elif ratio < th:
+            rep.warnings.append(
+                f"k_v/k_a = {ratio:.3g} is below the spurious-minimum threshold {th:.3g} "
+                f"({why}; RECONSTRUCTION 7.2): some starts can stall in a shrunken mirrored "
+                f"tetrahedron; raise k_v above {th:.3g} * k_a"
+            )
+    return rep
