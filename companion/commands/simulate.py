@@ -1,0 +1,237 @@
+"""`companion simulate MISSION`: the paper's double-integrator closed loop, many runs at once.
+
+Runs :func:`companion.formation.batch.simulate` (vectorised over runs, RK4 with barrier step
+guarding) in chunks, prints a rich summary table and writes ``DIR/report.json``; with one run
+it also writes PNG plots (``companion.plots``).
+
+Initial conditions (ENU m, zero velocity):
+* ``--runs 1``: the mission's configured ``start`` points;
+* ``--runs N > 1``: seeded uniform random positions in a cube of half-width
+  ``--half-width`` (default 3 m x max(1, (N_agents/4)^(1/3)), the paper's S1 cube for four
+  agents) centred on the configured starts' centroid, every pair > c_ij + 0.1 m apart;
+* ``--mirror``: the mirror image of the target shape (every distance right, every volume sign
+  wrong), centred on the starts' centroid, plus a seeded Gaussian 1 cm perturbation per
+  coordinate (an exactly symmetric mirror sits on a saddle, RECONSTRUCTION S2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from companion.config import Mission, load_mission
+from companion.errors import UserError
+
+DEFAULT_CHUNK = 200
+MIRROR_PERTURBATION_M = 0.01
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``simulate`` sub-command."""
+    p = subparsers.add_parser(
+        "simulate",
+        help="double-integrator simulation of a mission (many runs, report.json, plots)",
+        description="Simulate the paper's double-integrator closed loop for a mission file. "
+        "One run starts from the configured starts; N > 1 runs from seeded random starts; "
+        "--mirror from the mirrored target plus a 1 cm perturbation.",
+    )
+    p.add_argument("mission", help="mission file (TOML)")
+    p.add_argument("--runs", type=int, default=1, help="number of runs (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--mirror", action="store_true",
+                   help="start from the mirror image of the target (+ seeded 1 cm noise)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="simulated seconds per run (default: mission.duration_s)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default: a fresh folder under runs/)")
+    p.add_argument("--dt", type=float, default=0.01, help="integration step, s (default 0.01)")
+    p.add_argument("--half-width", type=float, default=None,
+                   help="half-width of the random start cube, m (default 3 x (N/4)^(1/3))")
+    p.add_argument("--saturate", action="store_true",
+                   help="limit |u| to limits.max_accel_mps2 (priority saturation, repulsion "
+                   "first); default: the unsaturated law, as in the paper")
+    p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK,
+                   help=f"runs simulated at once (default {DEFAULT_CHUNK})")
+    p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
+    p.set_defaults(func=handle)
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    if args.runs < 1:
+        raise UserError(f"--runs: {args.runs} is not a run count; use --runs 1 or more")
+    if args.duration is not None and not (0.0 < args.duration <= 3600.0):
+        raise UserError(f"--duration: {args.duration:g} s is out of range; use 0 < T <= 3600")
+    if not (1e-4 <= args.dt <= 0.1):
+        raise UserError(f"--dt: {args.dt:g} s is out of range; use 0.0001 <= dt <= 0.1")
+    if args.chunk < 1:
+        raise UserError(f"--chunk: {args.chunk} is not a run count; use --chunk 1 or more")
+    if args.half_width is not None and not (0.5 <= args.half_width <= 1000.0):
+        raise UserError(f"--half-width: {args.half_width:g} m is out of range; use 0.5 .. 1000")
+
+
+def default_out_dir(mission: Mission, root: Path = Path("runs")) -> Path:
+    """A fresh folder ``runs/simulate-<name>-<YYYYmmdd-HHMMSS>[-k]``."""
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = root / f"simulate-{mission.mission.name}-{stamp}"
+    out, k = base, 1
+    while out.exists():
+        k += 1
+        out = base.with_name(f"{base.name}-{k}")
+    return out
+
+
+def initial_positions(mission: Mission, spec, runs: int, seed: int, mirror: bool,
+                      half_width_m: float | None = None) -> tuple[np.ndarray, str]:
+    """(runs, N, 3) start positions (ENU m) and a short description of how they were made."""
+    from companion.formation import batch
+
+    starts = mission.starts_enu_m()
+    centre = starts.mean(axis=0)
+    if mirror:
+        try:
+            q0 = batch.mirror_start(spec, runs=runs, seed=seed,
+                                    perturbation_m=MIRROR_PERTURBATION_M)
+        except ValueError as exc:
+            raise UserError(f"{mission.path}: formation: {exc}; --mirror needs a shape") from None
+        q0 = q0 - q0.reshape(-1, 3).mean(axis=0) + centre
+        return q0, f"mirror of the target + N(0, {MIRROR_PERTURBATION_M} m) (seed {seed})"
+    if runs == 1:
+        return starts[None], "configured starts"
+    hw = half_width_m if half_width_m is not None else 3.0 * max(1.0, (spec.n / 4.0) ** (1 / 3))
+    try:
+        q0 = batch.random_starts(spec, runs, seed=seed, half_width_m=hw, center_m=centre)
+    except ValueError as exc:
+        raise UserError(f"--half-width: {exc}; use a larger --half-width") from None
+    return q0, f"uniform random in a cube of half-width {hw:.2f} m (seed {seed})"
+
+
+def _concat(results: list) -> object:
+    """Merge per-chunk BatchResults into one (trajectory of the first chunk)."""
+    if len(results) == 1:
+        return results[0]
+    first = results[0]
+    merged = {}
+    for f in dataclasses.fields(first):
+        vals = [getattr(r, f.name) for r in results]
+        if isinstance(vals[0], np.ndarray):
+            merged[f.name] = np.concatenate(vals)
+        elif f.name == "refined_steps":
+            merged[f.name] = int(sum(vals))
+        else:
+            merged[f.name] = vals[0]
+    return type(first)(**merged)
+
+
+def handle(args: argparse.Namespace) -> int:
+    """Run the simulation, print the summary, write report.json (and plots for one run)."""
+    from companion.formation import batch
+
+    _check_args(args)
+    mission = load_mission(args.mission)
+    spec = mission.formation_spec()
+    gains = mission.gains()
+    duration = args.duration if args.duration is not None else mission.mission.duration_s
+    q0, how = initial_positions(mission, spec, args.runs, args.seed, args.mirror,
+                                args.half_width)
+    out = args.out if args.out is not None else default_out_dir(mission)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--out: cannot create {out} ({exc.strerror}); choose another folder") \
+            from None
+    console = Console(highlight=False, stderr=False)
+    if not console.is_terminal:
+        console = Console(highlight=False, width=120)
+
+    kw = dict(
+        duration_s=duration,
+        dt_s=args.dt,
+        max_accel_mps2=mission.limits.max_accel_mps2 if args.saturate else None,
+        distance_tol=mission.phases.converged_distance_tol,
+        volume_tol=mission.phases.converged_volume_tol,
+    )
+    runs = args.runs
+    chunks = [(a, min(a + args.chunk, runs)) for a in range(0, runs, args.chunk)]
+    results = []
+    t0 = time.perf_counter()
+    with Progress(
+        TextColumn("[bold]simulate[/] {task.description}"), BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TimeRemainingColumn(),
+        console=Console(stderr=True), transient=True, disable=runs * duration < 200.0,
+    ) as progress:
+        task = progress.add_task(f"{runs} run(s) x {duration:g} s", total=len(chunks) * 1000)
+        for k, (a, b) in enumerate(chunks):
+            def cb(step: int, steps: int, k: int = k) -> None:
+                progress.update(task, completed=k * 1000 + int(1000 * step / max(steps, 1)))
+
+            res = batch.simulate(spec, gains, q0[a:b],
+                                 record_run=0 if (runs == 1 and k == 0) else None,
+                                 progress=cb, **kw)
+            results.append(res)
+    wall = time.perf_counter() - t0
+    res = _concat(results)
+    summary = res.summary()
+    failed = np.flatnonzero(~res.converged)
+    report = {
+        **summary,
+        "mission": mission.mission.name,
+        "mission_file": str(mission.path),
+        "agents": spec.n,
+        "seed": args.seed,
+        "mirror": bool(args.mirror),
+        "start": how,
+        "duration_s": float(res.duration_s),
+        "dt_s": float(res.dt_s),
+        "saturation_mps2": kw["max_accel_mps2"],
+        "gains": dataclasses.asdict(gains),
+        "distance_tol": kw["distance_tol"],
+        "volume_tol": kw["volume_tol"],
+        "max_final_speed_mps": float(res.final_speed_mps.max()),
+        "failed_runs": [int(i) for i in failed[:100]],
+        "wall_time_s": round(wall, 3),
+    }
+    plots: list[Path] = []
+    if runs == 1 and not args.no_plots and res.trajectory is not None:
+        from companion.plots import plot_run
+
+        title = mission.mission.name + (" (mirror start)" if args.mirror else "")
+        plots = plot_run(res.trajectory, spec, out, title=title)
+        report["plots"] = [p.name for p in plots]
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    print_summary(console, report, out)
+    return 0
+
+
+def print_summary(console: Console, report: dict, out: Path) -> None:
+    """Print the report's main figures as a rich table."""
+    def f(v, fmt="{:.4g}"):
+        return "-" if v is None else fmt.format(v)
+
+    t = Table(title=f"{report['mission']}: {report['runs']} run(s), {report['start']}",
+              title_justify="left")
+    t.add_column("figure")
+    t.add_column("value", justify="right")
+    runs = report["runs"]
+    t.add_row("converged", f"{report['converged']}/{runs}")
+    t.add_row("wrong orientation (mirror)", f"{report['wrong_orientation']}/{runs}")
+    t.add_row("collisions (r <= c_ij)", f"{report['collisions']}/{runs}")
+    t.add_row("median convergence time s", f(report["median_convergence_time_s"], "{:.2f}"))
+    t.add_row("max convergence time s", f(report.get("max_convergence_time_s"), "{:.2f}"))
+    t.add_row("max final distance error m", f(report["max_final_distance_error_m"], "{:.2e}"))
+    t.add_row("max final volume error m^3", f(report["max_final_volume_error_m3"], "{:.2e}"))
+    t.add_row("min margin r - c m", f(report["min_margin_m"], "{:.4f}"))
+    t.add_row("simulated s per run / dt s", f"{report['duration_s']:g} / {report['dt_s']:g}")
+    t.add_row("wall time s", f"{report['wall_time_s']:.2f}")
+    console.print(t)
+    console.print(f"report: {out / 'report.json'}")
+    for p in report.get("plots", []):
+        console.print(f"plot: {out / p}")
