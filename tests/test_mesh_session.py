@@ -218,9 +218,36 @@ def test_closed_neighbour_is_lost_quickly_and_its_rows_become_nan():
         assert 2 not in a.alive()
         assert np.all(np.isnan(a.relative_positions([0, 0, 0], (1, 2))[1]))
         assert a.counters["liveliness_lost"] == 1
+        events = a.poll_liveliness_events()
+        assert [(aid, alive) for aid, alive, _ in events] == [(2, True), (2, False)]
+        assert a.poll_liveliness_events() == []
     finally:
         a.close()
         b.close()
+
+
+def test_client_mode_through_a_router(tmp_path):
+    """Two clients under a (Python) router exchange states and see each other's tokens."""
+    router_conf = zenoh.Config.from_json5(json.dumps({
+        "mode": "router",
+        "listen": {"endpoints": ["tcp/127.0.0.1:17446"]},
+        "scouting": {"multicast": {"enabled": False}, "delay": 0},
+    }))
+    extra = 'mode = "client"\nendpoints = ["tcp/127.0.0.1:17446"]'
+    mission = _mission(tmp_path, 17400, extra)
+    ca, cb = mesh_config_for(mission, 1), mesh_config_for(mission, 2)
+    with zenoh.open(router_conf):
+        with Mesh(ca, [2]) as a, Mesh(cb, [1]) as b:
+            assert a.wait_for_peers([2], 5.0) == {2} and b.wait_for_peers([1], 5.0) == {1}
+            last = _publish_rounds([a, b], 10)
+            assert a.wait_for_states([2], 2.0) == {2}
+            assert b.wait_for_states([1], 2.0) == {1}
+            assert a.table()[2].state.seq == last[2] and b.table()[1].state.seq == last[1]
+            b.close()
+            t0 = time.monotonic()
+            while 2 in a.alive() and time.monotonic() - t0 < 3.0:
+                time.sleep(0.005)
+            assert a.table()[2].status == PeerStatus.LOST
 
 
 def test_injected_malformed_samples_are_dropped_counted_and_good_stream_flows():

@@ -305,6 +305,7 @@ class Mesh:
             0,
         )
         self._seen_cmds: collections.deque[tuple[int, int, int]] = collections.deque(maxlen=256)
+        self._alive_events: collections.deque[tuple[int, bool, int]] = collections.deque(maxlen=256)
         self._subs: list[Any] = []
         self._pub: Any = None
         self._token: Any = None
@@ -363,7 +364,12 @@ class Mesh:
             aid = int(last)
             if aid <= 0:
                 return
-            self.neighbours.set_alive(aid, sample.kind == zenoh.SampleKind.PUT)
+            alive = sample.kind == zenoh.SampleKind.PUT
+            now = time.monotonic_ns()
+            self.neighbours.set_alive(aid, alive, now)
+            if aid != self.agent_id:
+                with self._lock:
+                    self._alive_events.append((aid, alive, now))
         except Exception:  # noqa: BLE001 - foreign tokens with non-integer ids are ignored
             self._bump("callback_errors")
 
@@ -438,6 +444,17 @@ class Mesh:
     def alive(self) -> set[int]:
         """Ids whose liveliness token is present (own id excluded)."""
         return self.neighbours.alive_ids() - {self.agent_id}
+
+    def poll_liveliness_events(self) -> list[tuple[int, bool, int]]:
+        """Token changes since the last poll: (agent id, alive?, monotonic ns), oldest first.
+
+        For logging ("neighbour_lost" / "neighbour_back"); the table already reflects them.
+        Keeps the last 256 events between polls.
+        """
+        with self._lock:
+            out = list(self._alive_events)
+            self._alive_events.clear()
+        return out
 
     @property
     def counters(self) -> dict[str, int]:
