@@ -326,6 +326,9 @@ class Mesh:
             raise
 
     def _declare(self) -> None:
+        # Order matters: subscribers first, the liveliness token last. Declarations travel in
+        # order on each link, so whoever sees our token already knows our subscriptions (an
+        # operator that waits for the token and then sends a command is never too early).
         s = self._session
         cfg = self.cfg
         for aid in self.watch_ids:
