@@ -391,3 +391,50 @@ def test_bad_parameters_are_refused():
         Airframe(QuadParams(physics_rate_hz=100.0))
     with pytest.raises(ValueError, match="unknown"):
         Airframe(response="fast")
+
+
+# ---------------------------------------------------------------- paper S5 with the formation law
+
+S5_STARTS = {  # RECONSTRUCTION.md §4, S5; expected (settle s, min gap m, max tilt rad) of §5.4
+    "M+": ([(0, 0, 5), (0.5, 2.6, 5.2), (2.6, 0.4, 4.8), (1, 1, 3.6)], (10.51, 1.007, 0.151)),
+    "B+": ([(0, 0, 5), (3.5, 0.5, 5.5), (1, 3, 4.5), (1.5, 1.2, 7)], (16.81, 0.256, 0.528)),
+}
+
+
+@pytest.mark.parametrize("case", sorted(S5_STARTS))
+def test_paper_s5_quadcopters_reproduce_with_the_formation_law(case):
+    import itertools
+
+    formation = pytest.importorskip("companion.formation.spec")
+    from companion.formation.law import all_controls
+    from companion.formation.volume import signed_volume
+
+    ids = [1, 2, 3, 4]
+    alpha = 8.0 / (6.0 * math.sqrt(2.0))
+    spec = formation.FormationSpec.from_constraints(
+        ids, [0.5] * 4, [((i, j), 2.0) for i, j in itertools.combinations(ids, 2)],
+        [((1, 2, 3, 4), alpha)],
+    )  # fmt: skip
+    gains = formation.Gains(k_a=1.0, k_v=2.0, k_d=2.0)
+    start, (settle_ref, gap_ref, tilt_ref) = S5_STARTS[case]
+    fleet = [Airframe() for _ in ids]
+    for a, s in zip(fleet, start, strict=True):
+        a.reset(s)
+    pairs = list(itertools.combinations(range(4), 2))
+    dt, settle, gap, tilt = 0.01, None, math.inf, 0.0
+    for k in range(2000):  # 20 s, formation law at 100 Hz
+        q = np.array([a.position_enu_m for a in fleet])
+        p = np.array([a.velocity_enu_mps for a in fleet])
+        u = all_controls(spec, gains, q, p)
+        for a, ui in zip(fleet, u, strict=True):
+            a.step(dt, ui, 0.0, True)
+            tilt = max(tilt, abs(a.euler_enu_rad[0]), abs(a.euler_enu_rad[1]))
+        q = np.array([a.position_enu_m for a in fleet])
+        r = np.array([np.linalg.norm(q[i] - q[j]) for i, j in pairs])
+        gap = min(gap, float((r - 0.5).min()))
+        ok = np.abs(r - 2.0).max() < 0.02 and abs(signed_volume(*q) - alpha) < 0.01
+        settle = (settle or (k + 1) * dt) if ok else None
+    assert settle is not None  # converged and stayed converged
+    assert settle == pytest.approx(settle_ref, abs=1.0)
+    assert gap == pytest.approx(gap_ref, abs=0.05)
+    assert tilt == pytest.approx(tilt_ref, abs=0.03) and tilt <= 0.6
