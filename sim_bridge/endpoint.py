@@ -1,0 +1,609 @@
+"""MAVLink endpoint of one emulated vehicle: pymavlink codec (MAVLink 2) over raw UDP sockets.
+
+Instance i speaks as system i+1, component 1, on two links, as PX4 SITL does:
+the API link binds 127.0.0.1:14580+i and sends to 127.0.0.1:14540+i, the GCS link binds
+127.0.0.1:18570+i and sends to 127.0.0.1:<gcs_port> (14550 by default, 0 = no GCS link).
+Each link also replies to any peer that sent to it (up to :data:`MAX_PEERS`).
+
+The endpoint is thin: it decodes messages, hands commands and setpoints to the
+:class:`sim_bridge.autopilot.Autopilot`, answers with COMMAND_ACK (addressed to the sender) and
+streams telemetry at per-link rates (SET_MESSAGE_INTERVAL honoured; the ArduPilot flavour
+streams nothing but HEARTBEAT and a slow SYS_STATUS until asked). Sockets are non-blocking;
+nothing here sleeps. Malformed datagrams, unknown message ids and messages it does not handle
+are dropped and counted in :attr:`Endpoint.counters`, never raised.
+
+Frames: LOCAL_POSITION_NED is NED metres from the vehicle's home; GLOBAL_POSITION_INT is the
+home's geodetic position plus that offset (pymap3d), ``relative_alt`` above home.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import pymap3d
+from pymavlink.dialects.v20 import ardupilotmega as apm_dialect
+from pymavlink.dialects.v20 import common as common_dialect
+
+from sim_bridge import autopilot as ap
+from sim_bridge.params import ParamTable
+
+API_BIND_BASE = 14580
+API_TARGET_BASE = 14540
+GCS_BIND_BASE = 18570
+GCS_TARGET_DEFAULT = 14550
+HOST = "127.0.0.1"
+MAX_PEERS = 8
+
+MAV_TYPE_QUADROTOR = 2
+MAV_AUTOPILOT_PX4 = 12
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+# SYS_STATUS sensor bits: GYRO|ACCEL|MAG|ABS_PRESSURE|GPS|MOTOR_OUTPUTS|AHRS|PREARM_CHECK
+SENSORS = 0x1020802F
+SENSOR_GEOFENCE = 1 << 20
+PX4_CAPABILITIES = 0xE8FF  # 59647, what PX4 main advertises
+AP_CAPABILITIES = 0xFBEF
+PX4_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # 1.15.0 official
+AP_SW_VERSION = (4 << 24) | (5 << 16) | (0 << 8) | 255  # 4.5.0 official
+
+# message ids
+HEARTBEAT, SYS_STATUS, GPS_RAW_INT, ATTITUDE, ATTITUDE_QUATERNION = 0, 1, 24, 30, 31
+LOCAL_POSITION_NED, GLOBAL_POSITION_INT, VFR_HUD, BATTERY_STATUS = 32, 33, 74, 147
+AUTOPILOT_VERSION, HOME_POSITION, EXTENDED_SYS_STATE = 148, 242, 245
+
+# default stream rates [Hz] per link: PX4 "onboard" (API) and "normal" (GCS) profiles, trimmed
+PX4_API_RATES = {
+    SYS_STATUS: 2.0, EXTENDED_SYS_STATE: 5.0, LOCAL_POSITION_NED: 50.0,
+    GLOBAL_POSITION_INT: 20.0, ATTITUDE: 30.0, ATTITUDE_QUATERNION: 10.0, GPS_RAW_INT: 5.0,
+    BATTERY_STATUS: 1.0, HOME_POSITION: 0.5, VFR_HUD: 4.0,
+}
+PX4_GCS_RATES = {
+    SYS_STATUS: 1.0, EXTENDED_SYS_STATE: 1.0, LOCAL_POSITION_NED: 5.0,
+    GLOBAL_POSITION_INT: 5.0, ATTITUDE: 10.0, GPS_RAW_INT: 1.0, BATTERY_STATUS: 0.5,
+    HOME_POSITION: 0.2, VFR_HUD: 4.0,
+}
+AP_RATES = {SYS_STATUS: 0.2}
+STREAMABLE = frozenset(PX4_API_RATES) | {ATTITUDE_QUATERNION}
+MAX_RATE_HZ = 250.0
+# REQUEST_DATA_STREAM groups (ArduPilot)
+DATA_STREAMS = {
+    1: (GPS_RAW_INT,),
+    2: (SYS_STATUS, GPS_RAW_INT),
+    3: (),
+    6: (GLOBAL_POSITION_INT, LOCAL_POSITION_NED),
+    10: (ATTITUDE,),
+    11: (VFR_HUD,),
+    12: (BATTERY_STATUS, EXTENDED_SYS_STATE),
+}
+
+# commands
+CMD_NAV_RTL, CMD_NAV_LAND, CMD_NAV_TAKEOFF = 20, 21, 22
+CMD_DO_SET_MODE, CMD_DO_REPOSITION, CMD_PREFLIGHT_REBOOT = 176, 192, 246
+CMD_ARM_DISARM, CMD_GET_HOME, CMD_GET_INTERVAL, CMD_SET_INTERVAL = 400, 410, 510, 511
+CMD_REQUEST_MESSAGE, CMD_REQUEST_CAPABILITIES = 512, 520
+FTP_NAK, FTP_ERR_UNKNOWN_COMMAND = 129, 7
+
+
+@dataclass
+class Kinematics:
+    """Vehicle state for telemetry: local NED from home, FRD body, SI units."""
+
+    pos_ned_m: tuple[float, float, float]
+    vel_ned_mps: tuple[float, float, float]
+    attitude_ned_rad: tuple[float, float, float]
+    quaternion_ned: tuple[float, float, float, float]
+    rates_frd_radps: tuple[float, float, float]
+    throttle_pct: int = 0
+
+
+class Link:
+    """One UDP link: a bound non-blocking socket, its peers, codec and stream schedule."""
+
+    def __init__(self, name: str, bind_port: int, target_port: int | None, sysid: int,
+                 dialect, rates: dict[int, float]) -> None:
+        self.name = name
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((HOST, bind_port))
+        except OSError:
+            self.sock.close()
+            raise
+        self.sock.setblocking(False)
+        self.bind_port = bind_port
+        self.peers: list[tuple[str, int]] = [(HOST, target_port)] if target_port else []
+        self.tx = dialect.MAVLink(self, srcSystem=sysid, srcComponent=1)
+        self.rx = dialect.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.rx.robust_parsing = True
+        self.default_rates = dict(rates)
+        self.interval_s: dict[int, float] = {m: 1.0 / r for m, r in rates.items() if r > 0}
+        self.next_due: dict[int, float] = {}
+        self.send_errors = 0
+        self.param_queue: deque[int] = deque()
+
+    def write(self, buf: bytes) -> None:
+        """File-like sink of the pymavlink encoder: send ``buf`` to every peer."""
+        for addr in self.peers:
+            try:
+                self.sock.sendto(buf, addr)
+            except OSError:
+                self.send_errors += 1
+
+    def add_peer(self, addr: tuple[str, int]) -> None:
+        """Remember ``addr`` as a peer (oldest learnt peer dropped beyond MAX_PEERS)."""
+        if addr not in self.peers:
+            if len(self.peers) >= MAX_PEERS:
+                del self.peers[1]
+            self.peers.append(addr)
+
+    def set_rate(self, msgid: int, interval_s: float | None, now_s: float) -> None:
+        """Stream ``msgid`` every ``interval_s`` seconds (None = off)."""
+        if interval_s is None:
+            self.interval_s.pop(msgid, None)
+            self.next_due.pop(msgid, None)
+        else:
+            self.interval_s[msgid] = max(interval_s, 1.0 / MAX_RATE_HZ)
+            self.next_due[msgid] = now_s
+
+    def close(self) -> None:
+        """Close the socket."""
+        self.sock.close()
+
+
+class Endpoint:
+    """MAVLink face of one vehicle. Call :meth:`receive` when a socket is readable and
+    :meth:`service` every tick; :attr:`sockets` lists what to wait on."""
+
+    def __init__(self, instance: int, autopilot: ap.Autopilot, params: ParamTable,
+                 home: tuple[float, float, float], gcs_port: int = GCS_TARGET_DEFAULT,
+                 api_target_port: int | None = None, api_bind_port: int | None = None,
+                 gcs_bind_port: int | None = None) -> None:
+        """Bind the links of ``instance`` (raises OSError if a port is taken).
+
+        Ports default to PX4 SITL's (see the module docstring); the ``*_port`` arguments
+        override them (benchmarks use a private range)."""
+        self.instance = instance
+        self.sysid = instance + 1
+        self.autopilot = autopilot
+        self.params = params
+        self.home = (float(home[0]), float(home[1]), float(home[2]))
+        self.flavour = autopilot.flavour
+        self.is_px4 = self.flavour == "px4"
+        dialect = common_dialect if self.is_px4 else apm_dialect
+        self.M = dialect
+        api_rates = PX4_API_RATES if self.is_px4 else AP_RATES
+        gcs_rates = PX4_GCS_RATES if self.is_px4 else AP_RATES
+        target = API_TARGET_BASE + instance if api_target_port is None else api_target_port
+        api_bind = API_BIND_BASE + instance if api_bind_port is None else api_bind_port
+        gcs_bind = GCS_BIND_BASE + instance if gcs_bind_port is None else gcs_bind_port
+        self.links: list[Link] = [Link("api", api_bind, target, self.sysid, dialect, api_rates)]
+        if gcs_port:
+            try:
+                self.links.append(Link("gcs", gcs_bind, gcs_port, self.sysid, dialect,
+                                       gcs_rates))
+            except OSError:
+                self.links[0].close()
+                raise
+        self.sockets = [lk.sock for lk in self.links]
+        self._by_fd = {lk.sock.fileno(): lk for lk in self.links}
+        self.counters: Counter[str] = Counter()
+        self.unhandled_types: Counter[str] = Counter()
+        self._next_heartbeat = 0.0
+        self._boot_s: float | None = None
+        self._kin: Kinematics | None = None
+        self._kin_fn: Callable[[], Kinematics] | None = None
+        self._geo_cache: tuple[float, tuple[float, float, float]] | None = None
+        self._now = 0.0
+
+    # ------------------------------------------------------------------ plumbing
+    def close(self) -> None:
+        """Close every socket (idempotent)."""
+        for lk in self.links:
+            lk.close()
+
+    def link_for(self, sock: socket.socket) -> Link:
+        """The link owning ``sock``."""
+        return self._by_fd[sock.fileno()]
+
+    def _t_ms(self) -> int:
+        return int((self._now - (self._boot_s or 0.0)) * 1000.0) & 0xFFFFFFFF
+
+    def _kinematics(self) -> Kinematics:
+        if self._kin is None:
+            if self._kin_fn is None:
+                self._kin = Kinematics((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                                       (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+            else:
+                self._kin = self._kin_fn()
+        return self._kin
+
+    def _geodetic(self) -> tuple[float, float, float]:
+        if self._geo_cache is not None and self._geo_cache[0] == self._now:
+            return self._geo_cache[1]
+        n, e, d = self._kinematics().pos_ned_m
+        lat, lon, alt = pymap3d.ned2geodetic(n, e, d, *self.home)
+        geo = (float(lat), float(lon), float(alt))
+        self._geo_cache = (self._now, geo)
+        return geo
+
+    # ------------------------------------------------------------------ receive
+    def receive(self, sock: socket.socket, now_s: float) -> int:
+        """Read every pending datagram on ``sock`` and handle it; returns datagrams read."""
+        lk = self.link_for(sock)
+        self._now = now_s
+        if self._boot_s is None:
+            self._boot_s = now_s
+        n = 0
+        while n < 256:
+            try:
+                data, addr = sock.recvfrom(4096)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                self.counters["recv_errors"] += 1
+                break
+            n += 1
+            self.counters["datagrams"] += 1
+            lk.add_peer(addr)
+            self._handle_datagram(lk, data)
+        return n
+
+    def _handle_datagram(self, lk: Link, data: bytes) -> None:
+        rx = lk.rx
+        try:
+            msgs = rx.parse_buffer(data) or []
+        except Exception:  # noqa: BLE001 - any decoder failure is a malformed datagram
+            msgs = []
+            self.counters["malformed"] += 1
+        if rx.buf_len() > 0:  # a datagram holds whole messages: leftovers are garbage
+            self.counters["malformed"] += 1
+            rx.buf = bytearray()
+            rx.buf_index = 0
+            rx.expected_length = 8
+        for msg in msgs:
+            try:
+                self._handle(lk, msg)
+            except Exception as exc:  # noqa: BLE001 - a bad message never stops the vehicle
+                self.counters["handler_errors"] += 1
+                self.counters[f"handler_error:{type(exc).__name__}"] += 1
+
+    def _for_me(self, msg) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        if ts not in (0, self.sysid) or tc not in (0, 1):
+            self.counters["not_for_us"] += 1
+            return False
+        return True
+
+    def _handle(self, lk: Link, msg) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self.counters["malformed"] += 1
+            return
+        if mtype.startswith("UNKNOWN"):
+            self.counters["unknown"] += 1
+            return
+        self.counters["messages"] += 1
+        handler = self._HANDLERS.get(mtype)
+        if handler is None:
+            self.counters["unhandled"] += 1
+            self.unhandled_types[mtype] += 1
+            return
+        handler(self, lk, msg)
+
+    def _on_heartbeat(self, lk: Link, msg) -> None:
+        self.counters["peer_heartbeats"] += 1
+
+    def _on_command_long(self, lk: Link, msg) -> None:
+        if not self._for_me(msg):
+            return
+        p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        self._command(lk, msg, msg.command, p, is_int=False)
+
+    def _on_command_int(self, lk: Link, msg) -> None:
+        if not self._for_me(msg):
+            return
+        p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
+        self._command(lk, msg, msg.command, p, is_int=True, frame=msg.frame)
+
+    def _command(self, lk: Link, msg, cmd: int, p: tuple, is_int: bool, frame: int = 0) -> None:
+        self.counters["commands"] += 1
+        now = self._now
+        a = self.autopilot
+        res: ap.Result
+        follow_up: Callable[[], None] | None = None
+        if cmd == CMD_ARM_DISARM:
+            force = int(round(p[1])) == ap.FORCE_DISARM_MAGIC if math.isfinite(p[1]) else False
+            res = a.arm(now, force) if p[0] >= 0.5 else a.disarm(now, force)
+        elif cmd == CMD_DO_SET_MODE:
+            res = a.set_mode(now, int(_fin(p[0])), int(_fin(p[1])), int(_fin(p[2])))
+        elif cmd == CMD_NAV_TAKEOFF:
+            res = a.takeoff(now, float(p[6]))
+        elif cmd == CMD_NAV_LAND:
+            res = a.land(now)
+        elif cmd == CMD_NAV_RTL:
+            res = a.return_to_launch(now)
+        elif cmd == CMD_DO_REPOSITION:
+            res = self._reposition(p, is_int)
+        elif cmd == CMD_PREFLIGHT_REBOOT:
+            res = a.reboot(now) if int(_fin(p[0])) == 1 else ap.Result(ap.ACCEPTED)
+        elif cmd == CMD_SET_INTERVAL:
+            res = self._set_interval(lk, int(_fin(p[0])), p[1])
+        elif cmd == CMD_GET_INTERVAL:
+            msgid = int(_fin(p[0]))
+            iv = lk.interval_s.get(msgid)
+            res = ap.Result(ap.ACCEPTED)
+            us = -1 if iv is None else int(iv * 1e6)
+            follow_up = lambda: lk.tx.message_interval_send(msgid, us)  # noqa: E731
+        elif cmd in (CMD_REQUEST_MESSAGE, CMD_REQUEST_CAPABILITIES, CMD_GET_HOME):
+            msgid = {CMD_REQUEST_CAPABILITIES: AUTOPILOT_VERSION,
+                     CMD_GET_HOME: HOME_POSITION}.get(cmd, int(_fin(p[0])))
+            if msgid in STREAMABLE or msgid in (AUTOPILOT_VERSION, HEARTBEAT):
+                res = ap.Result(ap.ACCEPTED)
+                follow_up = lambda: self._send_message(lk, msgid)  # noqa: E731
+            else:
+                res = ap.Result(ap.UNSUPPORTED)
+        else:
+            res = ap.Result(ap.UNSUPPORTED)
+            self.counters["commands_unsupported"] += 1
+        lk.tx.command_ack_send(cmd, res.code, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        self.counters["acks"] += 1
+        if follow_up is not None:
+            follow_up()
+        self._flush_autopilot_events()
+
+    def _reposition(self, p: tuple, is_int: bool) -> ap.Result:
+        lat = p[4] / 1e7 if is_int else p[4]
+        lon = p[5] / 1e7 if is_int else p[5]
+        alt = p[6]
+        n, e, d = pymap3d.geodetic2ned(
+            lat if math.isfinite(lat) else self.home[0],
+            lon if math.isfinite(lon) else self.home[1],
+            alt if math.isfinite(alt) else self.home[2], *self.home)
+        cur = self._kinematics().pos_ned_m
+        target = (n if math.isfinite(lat) else cur[0], e if math.isfinite(lon) else cur[1],
+                  d if math.isfinite(alt) else cur[2])
+        return self.autopilot.reposition(self._now, target)
+
+    def _set_interval(self, lk: Link, msgid: int, interval_us: float) -> ap.Result:
+        if msgid not in STREAMABLE:
+            return ap.Result(ap.DENIED)
+        us = _fin(interval_us)
+        if us < 0:
+            lk.set_rate(msgid, None, self._now)
+        elif us == 0:
+            rate = lk.default_rates.get(msgid, PX4_API_RATES.get(msgid, 1.0))
+            lk.set_rate(msgid, 1.0 / rate if rate > 0 else None, self._now)
+        else:
+            lk.set_rate(msgid, us / 1e6, self._now)
+        return ap.Result(ap.ACCEPTED)
+
+    def _on_set_mode(self, lk: Link, msg) -> None:
+        if msg.target_system not in (0, self.sysid):
+            self.counters["not_for_us"] += 1
+            return
+        cm = int(msg.custom_mode)
+        if self.is_px4:
+            res = self.autopilot.set_mode(self._now, msg.base_mode, (cm >> 16) & 0xFF,
+                                          (cm >> 24) & 0xFF)
+            cmd = CMD_DO_SET_MODE
+        else:
+            res = self.autopilot.set_mode(self._now, msg.base_mode | 1, cm)
+            cmd = 11
+        lk.tx.command_ack_send(cmd, res.code, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        self._flush_autopilot_events()
+
+    def _on_set_position_target_local_ned(self, lk: Link, msg) -> None:
+        if not self._for_me(msg):
+            return
+        res = self.autopilot.set_position_target(
+            self._now, msg.coordinate_frame, msg.type_mask, (msg.x, msg.y, msg.z),
+            (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz), msg.yaw, msg.yaw_rate)
+        self.counters["setpoints" if res.ok else "setpoints_dropped"] += 1
+
+    def _on_param_request_list(self, lk: Link, msg) -> None:
+        if not self._for_me(msg):
+            return
+        lk.param_queue.extend(range(len(self.params)))
+
+    def _on_param_request_read(self, lk: Link, msg) -> None:
+        if not self._for_me(msg):
+            return
+        if msg.param_index >= 0:
+            p = self.params.by_index(msg.param_index)
+        else:
+            p = self.params.param(_param_id(msg.param_id))
+        if p is None:
+            self.counters["param_unknown"] += 1
+            return
+        self._send_param(lk, p.name)
+
+    def _on_param_set(self, lk: Link, msg) -> None:
+        if not self._for_me(msg):
+            return
+        name = _param_id(msg.param_id)
+        p = self.params.param(name)
+        if p is None:
+            self.counters["param_unknown"] += 1
+            return
+        if not self.params.set(name, self.params.decode_set(p, float(msg.param_value))):
+            self.counters["param_rejected"] += 1
+        for link in self.links:  # PX4 broadcasts the new value
+            self._send_param(link, name)
+
+    def _send_param(self, lk: Link, name: str) -> None:
+        p = self.params.param(name)
+        if p is None:
+            return
+        lk.tx.param_value_send(name.encode(), self.params.wire_value(p), p.ptype,
+                               len(self.params), self.params.index(name))
+
+    def _on_ping(self, lk: Link, msg) -> None:
+        if msg.target_system == 0 and msg.target_component == 0:
+            lk.tx.ping_send(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent())
+
+    def _on_timesync(self, lk: Link, msg) -> None:
+        if msg.tc1 == 0:
+            lk.tx.timesync_send(int(self._now * 1e9), msg.ts1)
+
+    def _on_request_data_stream(self, lk: Link, msg) -> None:
+        if self.is_px4:  # PX4 ignores the legacy stream requests
+            self.counters["unhandled"] += 1
+            self.unhandled_types["REQUEST_DATA_STREAM"] += 1
+            return
+        if not self._for_me(msg):
+            return
+        groups = DATA_STREAMS.values() if msg.req_stream_id == 0 else [
+            DATA_STREAMS.get(msg.req_stream_id, ())]
+        rate = float(msg.req_message_rate)
+        for group in groups:
+            for msgid in group:
+                on = msg.start_stop and rate > 0
+                lk.set_rate(msgid, 1.0 / rate if on else None, self._now)
+
+    def _on_file_transfer_protocol(self, lk: Link, msg) -> None:
+        if msg.target_system not in (0, self.sysid):
+            return
+        payload = bytes(msg.payload)
+        seq = struct.unpack_from("<H", payload, 0)[0] if len(payload) >= 2 else 0
+        session = payload[2] if len(payload) > 2 else 0
+        req_opcode = payload[3] if len(payload) > 3 else 0
+        reply = bytearray(251)
+        struct.pack_into("<HBBBBBBI", reply, 0, (seq + 1) & 0xFFFF, session, FTP_NAK, 1,
+                         req_opcode, 0, 0, 0)
+        reply[12] = FTP_ERR_UNKNOWN_COMMAND
+        lk.tx.file_transfer_protocol_send(0, msg.get_srcSystem(), msg.get_srcComponent(),
+                                          list(reply))
+
+    _HANDLERS: dict[str, Callable] = {
+        "HEARTBEAT": _on_heartbeat,
+        "COMMAND_LONG": _on_command_long,
+        "COMMAND_INT": _on_command_int,
+        "SET_MODE": _on_set_mode,
+        "SET_POSITION_TARGET_LOCAL_NED": _on_set_position_target_local_ned,
+        "PARAM_REQUEST_LIST": _on_param_request_list,
+        "PARAM_REQUEST_READ": _on_param_request_read,
+        "PARAM_SET": _on_param_set,
+        "PING": _on_ping,
+        "TIMESYNC": _on_timesync,
+        "REQUEST_DATA_STREAM": _on_request_data_stream,
+        "FILE_TRANSFER_PROTOCOL": _on_file_transfer_protocol,
+    }
+
+    # ------------------------------------------------------------------ send
+    def _flush_autopilot_events(self) -> None:
+        changed, texts = self.autopilot.drain_events()
+        if changed:
+            self._next_heartbeat = self._now  # a mode/arming change shows at once
+        for st in texts:
+            for lk in self.links:
+                lk.tx.statustext_send(st.severity, st.text.encode()[:50])
+
+    def service(self, now_s: float, kinematics: Callable[[], Kinematics]) -> None:
+        """Send what is due at ``now_s``: heartbeat, events, streams, queued parameters.
+
+        ``kinematics`` is called at most once, only if some telemetry is due.
+        """
+        self._now = now_s
+        if self._boot_s is None:
+            self._boot_s = now_s
+        self._kin = None
+        self._kin_fn = kinematics
+        self._flush_autopilot_events()
+        if now_s >= self._next_heartbeat:
+            self._next_heartbeat = now_s + 1.0
+            for lk in self.links:
+                self._send_heartbeat(lk)
+        for lk in self.links:
+            due = lk.next_due
+            for msgid, iv in lk.interval_s.items():
+                t = due.get(msgid, now_s)
+                if now_s >= t:
+                    # keep the phase, but never fall more than one period behind
+                    due[msgid] = max(t + iv, now_s)
+                    self._send_message(lk, msgid)
+            for _ in range(min(len(lk.param_queue), 16)):
+                p = self.params.by_index(lk.param_queue.popleft())
+                if p is not None:
+                    self._send_param(lk, p.name)
+
+    def _send_heartbeat(self, lk: Link) -> None:
+        a = self.autopilot
+        lk.tx.heartbeat_send(MAV_TYPE_QUADROTOR,
+                             MAV_AUTOPILOT_PX4 if self.is_px4 else MAV_AUTOPILOT_ARDUPILOTMEGA,
+                             a.base_mode(), a.custom_mode(), a.system_status())
+        self.counters["heartbeats_sent"] += 1
+
+    def _send_message(self, lk: Link, msgid: int) -> None:
+        tx = lk.tx
+        t_ms = self._t_ms()
+        if msgid == HEARTBEAT:
+            self._send_heartbeat(lk)
+        elif msgid == LOCAL_POSITION_NED:
+            k = self._kinematics()
+            tx.local_position_ned_send(t_ms, *k.pos_ned_m, *k.vel_ned_mps)
+        elif msgid == GLOBAL_POSITION_INT:
+            k = self._kinematics()
+            lat, lon, alt = self._geodetic()
+            v = k.vel_ned_mps
+            tx.global_position_int_send(
+                t_ms, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+                int(round(-k.pos_ned_m[2] * 1000)), _i16(v[0] * 100), _i16(v[1] * 100),
+                _i16(v[2] * 100), int(math.degrees(k.attitude_ned_rad[2]) % 360.0 * 100) % 36000)
+        elif msgid == ATTITUDE:
+            k = self._kinematics()
+            tx.attitude_send(t_ms, *k.attitude_ned_rad, *k.rates_frd_radps)
+        elif msgid == ATTITUDE_QUATERNION:
+            k = self._kinematics()
+            tx.attitude_quaternion_send(t_ms, *k.quaternion_ned, *k.rates_frd_radps)
+        elif msgid == SYS_STATUS:
+            tx.sys_status_send(SENSORS, SENSORS, SENSORS | SENSOR_GEOFENCE, 100, 16000, 500, 90,
+                               0, 0, 0, 0, 0, 0)
+        elif msgid == EXTENDED_SYS_STATE:
+            tx.extended_sys_state_send(0, self.autopilot.landed_state())
+        elif msgid == GPS_RAW_INT:
+            k = self._kinematics()
+            lat, lon, alt = self._geodetic()
+            v = k.vel_ned_mps
+            gs = math.hypot(v[0], v[1])
+            cog = int(math.degrees(math.atan2(v[1], v[0])) % 360.0 * 100) % 36000
+            tx.gps_raw_int_send(int(self._now * 1e6), 3, int(round(lat * 1e7)),
+                                int(round(lon * 1e7)), int(round(alt * 1000)), 80, 120,
+                                int(gs * 100), cog if gs > 0.2 else 65535, 10)
+        elif msgid == BATTERY_STATUS:
+            cells = [4000, 4000, 4000, 4000] + [65535] * 6
+            tx.battery_status_send(0, 0, 1, 32767, cells, 500, -1, -1, 90)
+        elif msgid == VFR_HUD:
+            k = self._kinematics()
+            v = k.vel_ned_mps
+            gs = math.hypot(v[0], v[1])
+            hdg = int(math.degrees(k.attitude_ned_rad[2]) % 360.0)
+            tx.vfr_hud_send(gs, gs, hdg, k.throttle_pct, self._geodetic()[2], -v[2])
+        elif msgid == HOME_POSITION:
+            lat, lon, alt = self.home
+            tx.home_position_send(int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                  int(round(alt * 1000)), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
+                                  0.0, 0.0, 0.0, int(self._now * 1e6))
+        elif msgid == AUTOPILOT_VERSION:
+            caps = PX4_CAPABILITIES if self.is_px4 else AP_CAPABILITIES
+            sw = PX4_SW_VERSION if self.is_px4 else AP_SW_VERSION
+            tx.autopilot_version_send(caps, sw, sw, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
+                                      0x4E4F4D0000000000 + self.sysid)
+        self.counters["tx"] += 1
+
+
+def _fin(x: float, default: float = 0.0) -> float:
+    return float(x) if x is not None and math.isfinite(x) else default
+
+
+def _i16(x: float) -> int:
+    return max(-32768, min(32767, int(round(x))))
+
+
+def _param_id(raw) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    return str(raw).split("\x00", 1)[0]

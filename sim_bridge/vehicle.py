@@ -1,0 +1,201 @@
+"""One emulated vehicle (airframe + autopilot + MAVLink endpoint) and the real-time loop.
+
+:class:`EmulatedVehicle` wires the physics (:class:`sim_bridge.airframe.Airframe`, local ENU
+from home), the mode machine (:class:`sim_bridge.autopilot.Autopilot`, local NED) and the
+endpoint (:class:`sim_bridge.endpoint.Endpoint`). :class:`RealTimeLoop` steps any number of
+vehicles on one fixed tick (250 Hz by default) against the wall clock, waiting on their
+sockets between ticks so commands are handled as they arrive.
+
+Real-time policy: each vehicle has its own clock that starts at 0 when the loop starts and
+advances by exactly one tick per step. When the process falls behind, the loop runs ticks back
+to back to catch up; if the backlog exceeds ``max_lag_s`` (0.1 s by default) it skips ahead:
+the clock jumps to within one tick of wall time and the skipped interval is not integrated
+(the vehicle's motion freezes for that long). So the vehicle clock never lags wall time by
+more than ``max_lag_s`` plus one tick; each skip is counted in :attr:`LoopStats.overruns` and
+the time lost in :attr:`LoopStats.skipped_s`.
+"""
+
+from __future__ import annotations
+
+import math
+import selectors
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_bridge.airframe import Airframe
+from sim_bridge.autopilot import Autopilot, VehicleState
+from sim_bridge.endpoint import GCS_TARGET_DEFAULT, Endpoint, Kinematics
+from sim_bridge.params import ParamTable
+
+DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL default home (lat deg, lon deg, m AMSL)
+TICK_HZ = 250.0
+
+
+class EmulatedVehicle:
+    """Airframe + autopilot + endpoint of emulator instance ``instance`` (sysid instance+1)."""
+
+    def __init__(
+        self,
+        instance: int,
+        autopilot: str = "px4",
+        home: tuple[float, float, float] = DEFAULT_HOME,
+        response: str = "ideal",
+        gcs_port: int = GCS_TARGET_DEFAULT,
+        api_target_port: int | None = None,
+        api_bind_port: int | None = None,
+        gcs_bind_port: int | None = None,
+    ) -> None:
+        """Create and bind the vehicle (raises OSError when a port is taken, ValueError on
+        bad arguments)."""
+        if instance < 0:
+            raise ValueError("instance must be >= 0")
+        self.instance = instance
+        self.sysid = instance + 1
+        self.params = ParamTable.for_autopilot(autopilot, self.sysid)
+        self.airframe = Airframe(response=response)
+        self.autopilot = Autopilot(autopilot, self.params, home_alt_amsl_m=home[2])
+        self.endpoint = Endpoint(instance, self.autopilot, self.params, home, gcs_port,
+                                 api_target_port, api_bind_port, gcs_bind_port)
+        self._weight_n = self.airframe.params.weight_n
+        self.now_s = 0.0
+
+    @property
+    def sockets(self) -> list:
+        """The endpoint's sockets (to wait on)."""
+        return self.endpoint.sockets
+
+    def state_ned(self) -> VehicleState:
+        """The airframe's state as the autopilot sees it (local NED from home)."""
+        af = self.airframe
+        x, y, z, vx, vy, vz = af.state[0:6]
+        att = af.attitude_ned()
+        return VehicleState(np.array([y, x, -z]), np.array([vy, vx, -vz]), att[2],
+                            af.on_ground, att)
+
+    def kinematics(self) -> Kinematics:
+        """Telemetry snapshot for the endpoint (NED, FRD)."""
+        af = self.airframe
+        x, y, z, vx, vy, vz = af.state[0:6]
+        throttle = int(min(100.0, 50.0 * af.thrust_n / self._weight_n))
+        return Kinematics((y, x, -z), (vy, vx, -vz), af.attitude_ned(), af.quaternion_ned(),
+                          af.angular_velocity_frd(), throttle)
+
+    def tick(self, now_s: float, dt_s: float) -> None:
+        """Run the autopilot at ``now_s`` and integrate the airframe over ``dt_s`` seconds."""
+        self.now_s = now_s
+        out = self.autopilot.update(now_s, self.state_ned())
+        a = out.accel_ned_mps2
+        self.airframe.step(dt_s, (a[1], a[0], -a[2]), 0.5 * math.pi - out.yaw_ned_rad,
+                           out.motors_on)
+
+    def service(self, now_s: float) -> None:
+        """Send the telemetry, heartbeats and events due at ``now_s``."""
+        self.endpoint.service(now_s, self.kinematics)
+
+    def receive(self, sock, now_s: float) -> None:
+        """Handle the datagrams waiting on ``sock``."""
+        self.endpoint.receive(sock, now_s)
+
+    def close(self) -> None:
+        """Close the sockets."""
+        self.endpoint.close()
+
+
+@dataclass
+class LoopStats:
+    """Real-time statistics of a :class:`RealTimeLoop` run."""
+
+    ticks: int = 0
+    overruns: int = 0  # times the loop skipped ahead
+    skipped_s: float = 0.0  # simulated time dropped by those skips
+    max_lag_s: float = 0.0  # largest lag of a tick behind its wall-clock time
+    late_ticks: int = 0  # ticks that started more than one tick period late
+    wall_s: float = 0.0
+    busy_s: float = 0.0  # time spent working (not waiting)
+
+
+class RealTimeLoop:
+    """Step ``vehicles`` together at ``tick_hz`` in real time (see the module docstring)."""
+
+    def __init__(self, vehicles: Sequence[EmulatedVehicle], tick_hz: float = TICK_HZ,
+                 max_lag_s: float = 0.1) -> None:
+        self.vehicles = list(vehicles)
+        self.dt = 1.0 / tick_hz
+        self.max_lag_s = max_lag_s
+        self.stats = LoopStats()
+        self._sel = selectors.DefaultSelector()
+        for v in self.vehicles:
+            for s in v.sockets:
+                self._sel.register(s, selectors.EVENT_READ, v)
+
+    def _drain(self, timeout: float, now_s: float) -> None:
+        for key, _ in self._sel.select(timeout):
+            key.data.receive(key.fileobj, now_s)
+
+    def run(self, should_stop: Callable[[], bool], duration_s: float | None = None) -> LoopStats:
+        """Run until ``should_stop()`` is true (checked at least every tick) or for
+        ``duration_s`` seconds of wall time; returns the statistics."""
+        dt = self.dt
+        st = self.stats
+        t0 = time.monotonic()
+        next_wall = t0
+        sim_t = 0.0
+        end = math.inf if duration_s is None else t0 + duration_s
+        busy0 = time.process_time()
+        while not should_stop():
+            now = time.monotonic()
+            if now >= end:
+                break
+            if now < next_wall:
+                self._drain(next_wall - now, sim_t)
+                continue
+            lag = now - next_wall
+            if lag > st.max_lag_s:
+                st.max_lag_s = lag
+            if lag > dt:
+                st.late_ticks += 1
+            if lag > self.max_lag_s:
+                skip = math.floor(lag / dt)
+                sim_t += skip * dt
+                next_wall += skip * dt
+                st.overruns += 1
+                st.skipped_s += skip * dt
+            if lag > dt:
+                self._drain(0.0, sim_t)  # keep handling input while catching up
+            for v in self.vehicles:
+                v.tick(sim_t, dt)
+            sim_t += dt
+            next_wall += dt
+            st.ticks += 1
+            for v in self.vehicles:
+                v.service(sim_t)
+        st.wall_s += time.monotonic() - t0
+        st.busy_s += time.process_time() - busy0
+        return st
+
+    def close(self) -> None:
+        """Close the selector and every vehicle's sockets."""
+        self._sel.close()
+        for v in self.vehicles:
+            v.close()
+
+
+def parse_home(text: str) -> tuple[float, float, float]:
+    """Parse "LAT,LON,ALT" (deg, deg, m AMSL); ValueError with the reason if invalid."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 3:
+        raise ValueError(f"expected LAT,LON,ALT, got {text!r}")
+    try:
+        lat, lon, alt = (float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"expected three numbers LAT,LON,ALT, got {text!r}") from None
+    if not all(math.isfinite(v) for v in (lat, lon, alt)):
+        raise ValueError(f"non-finite value in {text!r}")
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        raise ValueError(f"latitude must be in [-90, 90] and longitude in [-180, 180]: {text!r}")
+    if not (-1000.0 <= alt <= 10000.0):
+        raise ValueError(f"altitude must be in [-1000, 10000] m: {text!r}")
+    return (lat, lon, alt)
