@@ -129,12 +129,13 @@ def print_summary(console: Console, mission: Mission, spec, report) -> None:
 
     console.print(f"rigid in 3-D: {yn(getattr(report, 'rigid', None))}")
     console.print(f"realisable in 3-D: {yn(getattr(report, 'realisable', None))}")
+    notes: list[str] = []
     for attr in ("unique_shape_note", "notes"):
         note = getattr(report, attr, None)
-        if isinstance(note, str) and note:
-            console.print(f"note: {note}")
-        elif isinstance(note, list | tuple):
-            for n in note:
-                console.print(f"note: {n}")
+        for n in [note] if isinstance(note, str) else list(note or []):
+            if n and n not in notes:
+                notes.append(n)
+    for n in notes:
+        console.print(f"note: {n}")
     for w in mission.warnings + list(getattr(report, "warnings", [])):
         console.print(f"[yellow]warning[/]: {w}")
