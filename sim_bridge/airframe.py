@@ -151,6 +151,7 @@ class Airframe:
                 thrust = tx = ty = tz = 0.0
             if self._on_ground:
                 if thrust <= self._weight:
+                    resp.track(0.0, 0.0, 0.0)  # at rest: the realised acceleration is 0
                     continue  # held on the ground, level, at rest
                 self._on_ground = False
             s = rk4_step(s, h, thrust, tx, ty, tz, inv_m, g, drag, ix, iy, iz)

@@ -438,3 +438,12 @@ def test_paper_s5_quadcopters_reproduce_with_the_formation_law(case):
     assert settle == pytest.approx(settle_ref, abs=1.0)
     assert gap == pytest.approx(gap_ref, abs=0.05)
     assert tilt == pytest.approx(tilt_ref, abs=0.03) and tilt <= 0.6
+
+
+def test_realistic_takeoff_is_not_delayed_by_pushing_down_on_the_ground():
+    a = Airframe(response="realistic")
+    for _ in range(100):  # 2 s pushing down while landed
+        a.step(DT, np.array([0.0, 0.0, -3.0]), 0.0, True)
+    assert a.on_ground
+    a.step(DT, np.array([0.0, 0.0, 2.0]), 0.0, True)
+    assert not a.on_ground  # lifts off within one tick, the lag starts from rest
