@@ -288,6 +288,7 @@ class Mesh:
             lost_after_ns=cfg.lost_after_ms * 1_000_000,
         )
         self._lock = threading.Lock()
+        self._poll_lock = threading.Lock()  # serialises command polling (dedupe state)
         self._closed = False
         self._pid = os.getpid()
         self._seq = 0
@@ -523,6 +524,10 @@ class Mesh:
 
     def poll_command_messages(self) -> list[Command]:
         """Commands received since the last poll that apply to this agent (oldest first)."""
+        with self._poll_lock:
+            return self._poll_commands_locked()
+
+    def _poll_commands_locked(self) -> list[Command]:
         out: list[Command] = []
         if self._closed or self._cmd_sub is None:
             return out
