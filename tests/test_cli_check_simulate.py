@@ -1,0 +1,120 @@
+"""`companion check` and `companion simulate` through the real CLI (subprocesses)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import REPO_ROOT, run_cli
+
+CONFIGS = sorted((REPO_ROOT / "configs").glob("*.toml"))
+PAPER = "configs/paper_tetrahedron.toml"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def one_error_line(proc) -> str:
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
+def test_check_accepts_every_shipped_config(path: Path) -> None:
+    proc = run_cli("companion", "check", str(path.relative_to(REPO_ROOT)))
+    assert proc.returncode == 0, proc.stderr
+    out = proc.stdout
+    assert "valid" in out and "rigid in 3-D: yes" in out and "realisable in 3-D: yes" in out
+    assert "d_ij m" in out and "c_ij m" in out and "alpha*" in out
+
+
+def test_check_summary_of_the_paper_mission() -> None:
+    proc = run_cli("companion", "check", PAPER)
+    assert proc.returncode == 0
+    assert "+0.9428" in proc.stdout  # alpha* of the right-handed target
+    assert "2.0000" in proc.stdout and "0.500" in proc.stdout  # d_ij and c_ij
+    assert "non-neighbour pairs: none" in proc.stdout
+
+
+def test_check_syntax_error(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[mission]\nname = "x"\n[[agents]\nid = 1\n')
+    line = one_error_line(run_cli("companion", "check", str(bad)))
+    assert line.startswith(f"companion: error: {bad}: line 3, column ")
+    assert "invalid TOML" in line
+
+
+def test_check_unknown_field(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text((REPO_ROOT / PAPER).read_text().replace("k_d = 2.0", "k_dd = 2.0"))
+    line = one_error_line(run_cli("companion", "check", str(bad)))
+    assert line.startswith(f"companion: error: {bad}: controller.k_dd: unknown field; did you "
+                           "mean `k_d`?")
+
+
+def test_check_formation_error_and_missing_file(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    text = (REPO_ROOT / PAPER).read_text()
+    bad.write_text(text.replace('edges = "all"', "edges = [[1, 2], [2, 3], [3, 4], [1, 4]]"))
+    line = one_error_line(run_cli("companion", "check", str(bad)))
+    assert line.startswith(f"companion: error: {bad}: formation: constraints not rigid in 3-D")
+    line = one_error_line(run_cli("companion", "check", str(tmp_path / "missing.toml")))
+    assert "missing.toml: file not found" in line
+
+
+def test_simulate_bad_option(tmp_path: Path) -> None:
+    line = one_error_line(run_cli("companion", "simulate", PAPER, "--runs", "0",
+                                  "--out", str(tmp_path)))
+    assert "--runs: 0 is not a run count" in line
+
+
+def _report(out: Path) -> dict:
+    report = json.loads((out / "report.json").read_text())
+    for key in ("runs", "converged", "wrong_orientation", "collisions",
+                "median_convergence_time_s", "max_final_distance_error_m",
+                "max_final_volume_error_m3", "min_margin_m"):
+        assert key in report
+    return report
+
+
+def test_simulate_paper_mission_one_run_with_plots(tmp_path: Path) -> None:
+    out = tmp_path / "one"
+    proc = run_cli("companion", "simulate", PAPER, "--duration", "20", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    r = _report(out)
+    assert r["runs"] == 1 and r["converged"] == 1
+    assert r["wrong_orientation"] == 0 and r["collisions"] == 0
+    # M+ start with c = 0.5: about 10.5 s and a wide margin (RECONSTRUCTION 5.4, DI column)
+    assert 8.0 < r["median_convergence_time_s"] < 14.0
+    assert r["min_margin_m"] > 0.5
+    assert r["max_final_distance_error_m"] < 0.01 * 2.0
+    assert r["max_final_volume_error_m3"] < 0.02 * 0.9428
+    for name in ("trajectories.png", "distance_errors.png", "volumes.png", "margin.png"):
+        data = (out / name).read_bytes()
+        assert data.startswith(PNG_MAGIC) and len(data) > 5000, name
+    assert "converged" in proc.stdout
+
+
+def test_simulate_small_random_batch(tmp_path: Path) -> None:
+    out = tmp_path / "batch"
+    proc = run_cli("companion", "simulate", PAPER, "--runs", "6", "--seed", "3",
+                   "--duration", "45", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    r = _report(out)
+    assert r["runs"] == 6 and r["converged"] == 6
+    assert r["wrong_orientation"] == 0 and r["collisions"] == 0 and r["min_margin_m"] > 0
+    assert not (out / "trajectories.png").exists()  # plots only for one run
+
+
+def test_simulate_mirror_start_flips_to_the_right_orientation(tmp_path: Path) -> None:
+    out = tmp_path / "mirror"
+    proc = run_cli("companion", "simulate", PAPER, "--mirror", "--duration", "40",
+                   "--out", str(out), "--no-plots")
+    assert proc.returncode == 0, proc.stderr
+    r = _report(out)
+    assert r["mirror"] is True and r["converged"] == 1
+    assert r["wrong_orientation"] == 0 and r["collisions"] == 0 and r["min_margin_m"] > 0
+    assert r["median_convergence_time_s"] > 5.0  # it had to flip, not start converged
