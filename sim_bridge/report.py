@@ -226,12 +226,14 @@ class AgentLog:
     events: list[dict[str, Any]] = field(default_factory=list)
     summary: dict[str, Any] | None = None
     bad_lines: int = 0
+    no_position_lines: int = 0  # state lines before the first position fix (pos null)
+    last_state_phase: tuple[float, str] | None = None  # (t, phase) of the last state line
 
     def last_phase(self) -> str | None:
         """The agent's latest phase (state lines, phase events, summary)."""
         best_t, best = -math.inf, None
-        if self.states:
-            best_t, best = self.t[-1], self.phases[-1]
+        if self.last_state_phase is not None:
+            best_t, best = self.last_state_phase
         for ev in self.events:
             if ev.get("t", -math.inf) >= best_t and ev.get("event") == "phase":
                 name = _phase_from_detail(ev.get("detail", ""))
@@ -289,6 +291,13 @@ def read_agent_log(path: Path, agent: int) -> AgentLog:
         if kind == "state":
             pos = rec.get("pos")
             t = rec.get("t")
+            if isinstance(t, int | float) and rec.get("phase"):
+                phase = str(rec["phase"]).upper()
+                if log.last_state_phase is None or t >= log.last_state_phase[0]:
+                    log.last_state_phase = (float(t), phase)
+            if pos is None and isinstance(t, int | float):
+                log.no_position_lines += 1
+                continue
             if (
                 not isinstance(pos, list)
                 or len(pos) != 3

@@ -143,6 +143,20 @@ def write_synthetic_run(
                 "pid": 1,
             }
         ]
+        lines.append(
+            {
+                "t": t0 - 0.1,
+                "type": "state",
+                "phase": "CONNECT",
+                "pos": None,
+                "vel": None,
+                "u": None,
+                "min_margin_m": None,
+                "nbr_age_ms": {},
+                "period_ms": 20.0,
+                "compute_ms": 0.1,
+            }
+        )  # no position fix yet
         for k in range(20):  # climbing from the ground below the start
             p = start[a] * np.array([1.0, 1.0, k / 20.0])
             lines.append(
@@ -251,6 +265,7 @@ def test_report_of_a_good_synthetic_flight(tmp_path: Path) -> None:
     assert 0.0 < rep["min_margin_m"] <= D - 0.5 + 1e-6
     a3 = rep["per_agent"]["3"]
     assert a3["bad_log_lines"] == 1 and a3["control_rate_hz"] == 49.9
+    assert "bad_log_lines" not in rep["per_agent"]["1"]  # pos null before a fix is not bad
     assert a3["events"] == {"phase": 1} and a3["last_phase"] == "LANDED"
     path = write_report(tmp_path, rep)
     assert json.loads(path.read_text())["agents"] == 4
