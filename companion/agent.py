@@ -477,7 +477,8 @@ class Agent:
 
         compute_ms = (time.monotonic() - t0) * 1e3
         in_formation = self.phase in FLYING or step.control != Control.NONE
-        if in_formation or self.steps % max(1, round(self.rate_hz / 10.0)) == 0:
+        every = max(1, round(self.rate_hz / 10.0))
+        if in_formation or step.done or self.steps % every == 0:
             self.log.state(
                 phase=self.phase.name,
                 pos=pos,
