@@ -517,8 +517,9 @@ class Launcher:
         c = failed[0]
         log = rpt.read_agent_log(self.out_dir / f"agent_{c.agent}.jsonl", c.agent or 0)
         why = (log.summary or {}).get("reason") or self.stderr_tail(c) or "no output"
-        phase = log.last_phase() or "before its first log line"
-        return f"agent {c.agent}: companion exited {c.exit_code} in phase {phase}: {why}"
+        phase = log.last_phase()
+        where = f"in phase {phase}" if phase else "before its first log line"
+        return f"agent {c.agent}: companion exited {c.exit_code} {where}: {why}"
 
 
 # --------------------------------------------------------------------------------------------
