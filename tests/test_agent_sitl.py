@@ -21,7 +21,7 @@ import pytest
 from companion.config import load_mission
 from companion.flightlog import read_log
 from companion.vehicle.frames import enu_to_geodetic
-from tests.conftest import REPO_ROOT
+from tests.conftest import REPO_ROOT, cli_command, cli_env
 
 pytestmark = pytest.mark.slow
 
@@ -288,3 +288,26 @@ def test_malformed_samples_are_dropped_and_counted(spawn, tmp_path):
         assert s["mesh"]["dropped_nonfinite"] > 100
         assert s["dropped_samples"] >= 300
         assert s["control_rate_hz"] >= 0.95 * 50.0, s
+
+
+def test_operator_land_command(spawn, tmp_path):
+    fleet = Fleet(spawn, tmp_path, write_mission(tmp_path, hold_s=30.0), 17640, "px4")
+    fleet.start()
+    fleet.wait_for_phase("FORMATION")
+    ctl = subprocess.run(
+        cli_command(
+            "companion", "ctl", str(fleet.mission_path), "land", "--zenoh-base-port", "17640"
+        ),
+        cwd=REPO_ROOT, env=cli_env(),
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert ctl.returncode == 0, ctl.stderr
+    assert "land sent to agents [1, 2, 3, 4]" in ctl.stdout
+    codes = fleet.wait(timeout_s=60.0)
+    assert codes == dict.fromkeys(fleet.ids, 1)  # cut short: not a completed mission
+    for aid in fleet.ids:
+        log = fleet.log(aid)
+        assert [e["detail"] for e in events(log, "command")] == ["operator land"]
+        s = log[-1]
+        assert s["ok"] is False and s["reason"] == "operator land"
+        assert s["final_phase"] == "LANDED"
