@@ -108,6 +108,8 @@ class Output:
     accel_ned_mps2: np.ndarray
     yaw_ned_rad: float
     motors_on: bool
+    shaped: bool = False  # True: a client's raw acceleration setpoint (the response model
+    # shapes it); False: the autopilot's own position/velocity loops (bypass the shaping)
 
 
 @dataclass(frozen=True)
@@ -665,7 +667,7 @@ class Autopilot:
                 brake = self._pos_vel_loop(np.full(3, np.nan), np.full(3, np.nan),
                                            np.full(3, np.nan))
                 a[free] = brake[free]
-            return self._out(np.clip(a, -2.0 * G_MPS2, 2.0 * G_MPS2))
+            return Output(np.clip(a, -2.0 * G_MPS2, 2.0 * G_MPS2), self._guid.yaw, True, True)
         if self._state.on_ground and not (sp.has_vel and sp.vel[2] < 0) and not (
             sp.has_pos and sp.pos[2] < self._state.pos_ned_m[2] - 0.1
         ):
@@ -699,7 +701,8 @@ class Autopilot:
         if sp.has_acc and not sp.has_pos and not sp.has_vel:
             if s.on_ground:
                 return self._idle()  # accel control on the ground only spools down
-            return self._out(np.clip(sp.acc, -2.0 * G_MPS2, 2.0 * G_MPS2))
+            return Output(np.clip(sp.acc, -2.0 * G_MPS2, 2.0 * G_MPS2), self._guid.yaw, True,
+                          True)
         if s.on_ground and not (sp.has_vel and sp.vel[2] < 0) and not (
             sp.has_pos and sp.pos[2] < s.pos_ned_m[2] - 0.1
         ):

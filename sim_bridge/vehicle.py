@@ -89,7 +89,7 @@ class EmulatedVehicle:
         out = self.autopilot.update(now_s, self.state_ned())
         a = out.accel_ned_mps2
         self.airframe.step(dt_s, (a[1], a[0], -a[2]), 0.5 * math.pi - out.yaw_ned_rad,
-                           out.motors_on)
+                           out.motors_on, out.shaped)
 
     def service(self, now_s: float) -> None:
         """Send the telemetry, heartbeats and events due at ``now_s``."""

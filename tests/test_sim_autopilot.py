@@ -54,7 +54,8 @@ class Sim:
                 self.ap.set_position_target(self.t, *setpoint)
             out = self.ap.update(self.t, self.state())
             a = out.accel_ned_mps2
-            self.af.step(DT, (a[1], a[0], -a[2]), 0.5 * math.pi - out.yaw_ned_rad, out.motors_on)
+            self.af.step(DT, (a[1], a[0], -a[2]), 0.5 * math.pi - out.yaw_ned_rad, out.motors_on,
+                         out.shaped)
             self.t += DT
 
     def texts(self) -> list[str]:

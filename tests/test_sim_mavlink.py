@@ -145,9 +145,11 @@ class Mavsdk:
         self.action.takeoff()
         self.wait(lambda: self.ned().position.down_m < -2.4 and self.mode() == "HOLD", 12.0,
                   "takeoff to MIS_TAKEOFF_ALT then HOLD")
+        # settled: an accel-only setpoint of 0 keeps whatever velocity is present
+        self.wait(lambda: abs(self.ned().velocity.down_m_s) < 0.02, 5.0, "settled in HOLD")
 
     def accel_phases(self, phases: list[tuple[float, float]]) -> list[tuple]:
-        """Stream north accelerations [(a, seconds)] at 50 Hz; samples (t, sent a, n, vn, d)."""
+        """Stream north accelerations [(a, s)] at 50 Hz; samples (t, sent a, n, vn, d, vd)."""
         from mavsdk.plugins.offboard import AccelerationNed
 
         samples = []
@@ -157,7 +159,8 @@ class Mavsdk:
                 self.offboard.set_acceleration_ned(AccelerationNed(a, 0.0, 0.0))
                 pv = self.ned()
                 samples.append((time.monotonic(), a, pv.position.north_m,
-                                pv.velocity.north_m_s, pv.position.down_m))
+                                pv.velocity.north_m_s, pv.position.down_m,
+                                pv.velocity.down_m_s))
                 time.sleep(0.02)
         return samples
 
@@ -167,7 +170,7 @@ class Mavsdk:
 
 def double_integrator(samples: list[tuple], lag_s: float) -> list[tuple[float, float]]:
     """(n, vn) of a double integrator driven by the sent accelerations, delayed by lag_s."""
-    t0, _, n0, v0, _ = samples[0]
+    t0, _, n0, v0 = samples[0][:4]
     out = []
     n, v, t = n0, v0, t0
     k = 0
@@ -212,7 +215,9 @@ def test_mavsdk_full_flight_follows_the_double_integrator(spawn) -> None:
         assert err_n < 0.15 and err_v < 0.15, (err_n, err_v)
         travelled = samples[-1][2] - samples[0][2]
         assert travelled > 3.5  # 2 m/s for a few seconds: a real motion, not a stand-still
-        assert max(abs(s[4] - samples[0][4]) for s in samples) < 0.05  # z held (accel 0)
+        # z: accel 0 -> constant vertical velocity (whatever was left from the takeoff)
+        t0, d0, vd0 = samples[0][0], samples[0][4], samples[0][5]
+        assert max(abs(s[4] - d0 - vd0 * (s[0] - t0)) for s in samples) < 0.05
         c.offboard.stop()
         c.wait(lambda: c.mode() == "HOLD", 3.0, "HOLD after offboard.stop()")
         c.action.land()
@@ -231,7 +236,6 @@ def test_mavsdk_response_realistic_probe_matches_px4(spawn) -> None:
     c = Mavsdk(1)
     try:
         c.takeoff_to_hold()
-        time.sleep(1.0)
         from mavsdk.plugins.offboard import AccelerationNed
 
         c.offboard.set_acceleration_ned(AccelerationNed(0.0, 0.0, 0.0))
@@ -405,7 +409,7 @@ def test_mavproxy_sees_the_vehicle_and_its_mode(spawn, tmp_path) -> None:
     inst = 3
     start_vehicle(spawn, inst, gcs="14451")
     cmd = [sys.executable, "-m", "MAVProxy.mavproxy", "--master=udpin:127.0.0.1:14451",
-           "--non-interactive", f"--state-basedir={tmp_path}", "--default-modules=",
+           "--non-interactive", f"--state-basedir={tmp_path}", "--default-modules=param,ftp",
            f"--logfile={tmp_path / 'mav.tlog'}"]
     proxy = subprocess.Popen(cmd, cwd=tmp_path, env=cli_env(), stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)
