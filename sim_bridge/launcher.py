@@ -46,6 +46,8 @@ MAX_INSTANCE = 39  # instance >= 40 would bind 14580 + I = 14540 + (I + 40)
 STARTUP_MARGIN_S = 30.0  # added to the mission's phase timeouts for the default --timeout
 FAILURE_GRACE_S = 10.0  # after one companion fails, time the others get to finish on their own
 STOP_GRACE_S = 5.0  # SIGTERM -> SIGKILL
+VEHICLE_READY_TIMEOUT_S = 30.0  # emulators print "... ready" once bound
+COMPANION_STAGGER_S = 0.25  # delay between companion starts
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -417,6 +419,37 @@ class Launcher:
             self._start(
                 "companion", agent, cmd, f"companion_{agent}.stdout", f"companion_{agent}.stderr"
             )
+            # Spread the start-up CPU burst (imports, MAVSDK server, Zenoh session) of N
+            # companions: on 2 cores, N simultaneous starts starve the first ones' links.
+            if i + 1 < len(self.ids):
+                time.sleep(COMPANION_STAGGER_S)
+
+    def wait_vehicles_ready(self, timeout_s: float) -> str | None:
+        """Wait until every emulator process printed its "ready" line; the failure reason if
+        one exited or the wait timed out, else None."""
+        deadline = time.monotonic() + timeout_s
+        vehicles = [c for c in self.children if c.role != "companion"]
+        while True:
+            for c in vehicles:
+                if c.poll() is not None:
+                    return (
+                        f"{c.role} of agent {c.agent} could not start (exit {c.exit_code}): "
+                        f"{self.stderr_tail(c) or 'no output'}"
+                    )
+            logs = (
+                ["vehicles.log"]
+                if self.opts.vehicles_in_one_process
+                else [f"vehicle_{c.agent}.log" for c in vehicles]
+            )
+            ready = 0
+            for name in logs:
+                with contextlib.suppress(OSError):
+                    ready += " ready" in (self.out_dir / name).read_text(errors="replace")
+            if ready == len(logs):
+                return None
+            if time.monotonic() > deadline:
+                return f"emulated vehicles not ready after {timeout_s:.0f} s ({ready}/{len(logs)})"
+            time.sleep(0.1)
 
     def stop_all(self) -> None:
         """Stop every child still running, companions first: SIGTERM, bounded wait, SIGKILL;
@@ -631,15 +664,8 @@ def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
                     echo(f"[{time.monotonic() - t0:6.1f} s] agent {agent}: {phase}")
 
         launcher.start_vehicles()
-        time.sleep(0.5)
-        dead = [c for c in launcher.children if c.poll() is not None]
-        if dead:
-            c = dead[0]
-            reason = (
-                f"{c.role} of agent {c.agent} could not start (exit {c.exit_code}): "
-                f"{launcher.stderr_tail(c) or 'no output'}"
-            )
-        else:
+        reason = launcher.wait_vehicles_ready(VEHICLE_READY_TIMEOUT_S)
+        if reason is None:
             launcher.start_companions()
             reason = launcher.watch(t0 + opts.timeout_s, progress, tick)
     except Interrupted as exc:
