@@ -547,8 +547,24 @@ class Launcher:
         ]
         if not failed:
             return None
-        c = failed[0]
-        log = rpt.read_agent_log(self.out_dir / f"agent_{c.agent}.jsonl", c.agent or 0)
+        logs = {
+            c.agent: rpt.read_agent_log(self.out_dir / f"agent_{c.agent}.jsonl", c.agent or 0)
+            for c in failed
+        }
+
+        def first_fault_t(c: Child) -> float:
+            """Time of the agent's first abnormal phase change (FAILSAFE, ABORTED, or LAND with
+            a reason): the root cause is the agent that failed first, not the first listed."""
+            for ev in logs[c.agent].events:
+                d = str(ev.get("detail", ""))
+                if ev.get("event") == "phase" and (
+                    "-> FAILSAFE" in d or "-> ABORTED" in d or "-> LAND:" in d
+                ):
+                    return float(ev.get("t", float("inf")))
+            return float("inf")
+
+        c = min(failed, key=first_fault_t)
+        log = logs[c.agent]
         why = (log.summary or {}).get("reason") or self.stderr_tail(c) or "no output"
         phase = log.last_phase()
         where = f"in phase {phase}" if phase else "before its first log line"
