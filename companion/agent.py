@@ -377,10 +377,12 @@ class Agent:
         for name, detail in sv.events:
             self._event(name, detail)
         health |= sv.health
-        fault_reason = ""
+        fault_reason = self.supervisor.failed_reason
+        if sv.failure:
+            self._events.append("mission_failed")
         if sv.request:
             self._events.append(sv.request)
-            fault_reason = self.supervisor.failed_reason or (sv.events[-1][1] if sv.events else "")
+            fault_reason = fault_reason or (sv.events[-1][1] if sv.events else "")
 
         # own convergence
         conv_d = conv_v = None

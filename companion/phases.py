@@ -108,7 +108,9 @@ class PhaseInputs:
     including this one, to its CONVERGED health bit. ``events`` are names of things that
     happened since the last step: ``connect_ok``, ``connect_failed``, ``healthy_failed``,
     ``arm_failed``, ``takeoff_failed``, ``offboard_failed``, ``land_failed``, ``hold_done``,
-    ``cmd_land``, ``cmd_abort``, ``fault_land`` (supervisor: land now, mission failed),
+    ``cmd_land``, ``cmd_abort``, ``mission_failed`` (a fault doomed the mission: the outcome
+    is fixed now, with ``fault_reason``, whatever ends the flight later), ``fault_land``
+    (supervisor: land now, mission failed),
     ``fault_failsafe`` (supervisor: stop commanding, autopilot in charge).
     """
 
@@ -218,6 +220,8 @@ class PhaseMachine:
             self._go(Phase.CONNECT, t)
             ph, elapsed = self.phase, 0.0
 
+        if "mission_failed" in ev:  # a fault doomed the mission; its handling follows
+            self._fail(x.fault_reason or "failsafe")
         # operator commands and supervisor faults take precedence over normal progress
         if ph not in TERMINAL_PHASES:
             if "cmd_abort" in ev and ph != Phase.ABORTED:

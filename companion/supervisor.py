@@ -137,6 +137,7 @@ class Verdict:
     obstacles: Mapping[int, np.ndarray] = field(default_factory=dict)  # lost agents' last pos
     events: tuple[tuple[str, str], ...] = ()
     request: str | None = None  # "fault_land" | "fault_failsafe" (a PhaseInputs event)
+    failure: str | None = None  # set on the step a fault dooms the mission (first cause)
     health: Health = Health.NONE  # NEIGHBOURS_OK | BARRIER_FAULT | GEOFENCE bits
 
 
@@ -157,6 +158,7 @@ class Supervisor:
         self._stopped = False
         self._geofence = False
         self._land_requested = False
+        self._failure: str | None = None
         self.counts: dict[str, int] = {}
 
     def _event(self, out: list, name: str, detail: str) -> None:
@@ -164,6 +166,8 @@ class Supervisor:
         self.counts[name] = self.counts.get(name, 0) + 1
 
     def _start_hold(self, x: SupervisorInputs, limit_s: float, reason: str) -> None:
+        if self._failure is None:
+            self._failure = reason
         if self._hold_since is None:
             pos = x.pos_enu_m if x.pos_enu_m is not None else np.zeros(3)
             self._hold_point = np.array(pos, dtype=float)
@@ -177,6 +181,7 @@ class Supervisor:
         """Evaluate every failsafe for one loop step."""
         ev: list[tuple[str, str]] = []
         cfg = self.cfg
+        had_failure = self._failure is not None
         health = Health.NONE
         request: str | None = None
         flying = x.phase in FLYING
@@ -226,8 +231,13 @@ class Supervisor:
                 self._stopped = True
             if self._stopped:
                 request = "fault_failsafe"
+                self._failure = self._failure or x.link_fault
+        new_failure = self._failure if (self._failure and not had_failure) else None
         if self._stopped:
-            return Verdict(Override.STOP, events=tuple(ev), request=request, health=health)
+            return Verdict(
+                Override.STOP, events=tuple(ev), request=request, health=health,
+                failure=new_failure,
+            )  # fmt: skip
 
         # (e) geofence
         if flying and x.pos_enu_m is not None:
@@ -285,12 +295,13 @@ class Supervisor:
             events=tuple(ev),
             request=request,
             health=health,
+            failure=self._failure if (self._failure and not had_failure) else None,
         )
 
     @property
     def failed_reason(self) -> str:
         """Why the supervisor ended the mission ('' if it did not)."""
-        return self._hold_reason if self._land_requested else ""
+        return self._failure or ""
 
 
 def _pname(p: Phase | None) -> str:

@@ -184,3 +184,16 @@ def test_land_timeout_is_a_failsafe():
     s = m.step(_air(t + 21.5, {}))
     assert s.phase == Phase.FAILSAFE and s.ok is False
     assert any(e[0] == "land_timeout" for e in s.events)
+
+
+def test_first_failure_cause_is_the_reason():
+    m = _machine()
+    t = _fly_to_ready(m)
+    m.step(_air(t + 1, dict.fromkeys(PEERS, Phase.READY)))
+    s = m.step(
+        _air(t + 2, dict.fromkeys(PEERS, Phase.FORMATION), events=("mission_failed",),
+             fault_reason="agent 4 lost")
+    )  # fmt: skip
+    assert s.phase == Phase.FORMATION  # the supervisor holds; the phase stays
+    s = m.step(_air(t + 3, {2: Phase.LAND, 3: Phase.FORMATION, 4: Phase.FORMATION}))
+    assert s.phase == Phase.LAND and m.ok is False and m.reason == "agent 4 lost"

@@ -223,9 +223,11 @@ def test_companion_killed_mid_formation(spawn, tmp_path):
         lost = events(log, "neighbour_lost")
         assert lost and f"agent {victim}" in lost[0]["detail"], events(log)
         assert lost[0]["t"] - t_kill < 1.5  # liveliness drop, well before lost_after_ms + lease
-        land = events(log, "failsafe_land")
+        # held, then landed: by its own hold timer (failsafe_land) or because a partner's
+        # timer fired first and that partner left the formation
+        land = [e for e in events(log, "phase") if "-> LAND:" in e["detail"]]
         assert land and land[0]["t"] >= lost[0]["t"]
-        holds = [r for r in states(log) if r["t"] > lost[0]["t"] and r["t"] < land[0]["t"]]
+        holds = [r for r in states(log) if lost[0]["t"] < r["t"] < land[0]["t"]]
         assert holds and all(r["override"] in ("hold", "emergency") for r in holds)
         s = log[-1]
         assert s["type"] == "summary" and s["ok"] is False and s["final_phase"] == "LANDED"

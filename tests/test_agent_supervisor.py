@@ -70,6 +70,7 @@ def test_lost_agent_holds_with_its_last_position_as_obstacle_then_lands():
     peers = {**_fresh(2), 3: PeerInfo("lost", last, Phase.FORMATION)}
     v = s.step(_x(1.0, peers=peers))
     assert v.override == Override.HOLD and "neighbour_lost" in [e[0] for e in v.events]
+    assert v.failure == "agent 3 lost"  # the mission is doomed from this step
     np.testing.assert_array_equal(v.hold_point, P)
     np.testing.assert_array_equal(v.obstacles[3], last)
     v = s.step(_x(2.9, peers=peers))
