@@ -86,9 +86,10 @@ def obstacle_repulsion(
     epsilon_m: float = 0.01,
 ) -> np.ndarray:
     """Repulsion (ENU m/s^2) from fixed points at relative positions ``obstacles_rel_m`` (K, 3)
-    (obstacle - own), collision distances ``c_m`` (K,), active below ``range_m`` (K,): the
-    gradient of k_r * (ln((r - c)/(R - c)) ... ) style barrier, i.e. magnitude
-    k_r * (R - r) / ((R - c)(r - c) r) * r away from the point, saturated at r <= c + eps."""
+    (obstacle - own), collision distances ``c_m`` (K,), active below ``range_m`` (K,):
+    magnitude k_r * (R - r) / ((R - c)(r - c)) along the unit vector away from the point; r is
+    floored at c + ``epsilon_m`` (saturated maximal push, never the flipped sign of the log
+    barrier below c). Zero at and beyond R."""
     out = np.zeros(3)
     for rel, c, big_r in zip(np.atleast_2d(obstacles_rel_m), c_m, range_m, strict=True):
         r = float(np.linalg.norm(rel))
