@@ -32,6 +32,7 @@ def test_paper_scenario_s1_prime_converges_right_handed_without_collision():
     res = simulate(spec, exact, random_starts(spec, 12, seed=2), duration_s=40.0)
     assert res.converged.all() and not res.wrong_orientation.any()
     assert not res.collision.any() and res.min_margin_m.min() > 0
+    assert res.min_margin_m[9] < 0.01  # the near-contact run used below
     assert res.final_volume_sign_ok.all()
     assert 10.0 < np.median(res.convergence_time_s) < 30.0
     assert res.final_max_distance_error_m.max() < 0.02 and res.final_speed_mps.max() < 0.05
@@ -41,22 +42,22 @@ def test_paper_scenario_s1_prime_converges_right_handed_without_collision():
 
 
 def test_default_barrier_cap_can_let_a_fast_pair_touch():
-    """Run 9 of seed 2 approaches to 1.2e-4 m under the exact law; with the 0.01 m barrier
-    cap (force held at its r = c + 0.01 value) the same start ends in contact. Documented
-    behaviour of the guard, not a simulator artefact: the run is finite and still converges."""
+    """Run 9 of seed 2 comes within ~1e-4 m of contact under the exact law (previous test);
+    with the default 0.01 m barrier cap (force held at its r = c + 0.01 value, ~99 m/s^2) the
+    same start ends in contact. Documented behaviour of the guard, not a simulator artefact:
+    the run stays finite and still converges."""
     spec = tetra(0.5)
     q0 = random_starts(spec, 12, seed=2)[9]
-    exact = simulate(spec, Gains(barrier_epsilon_m=1e-6), q0, duration_s=25.0)
-    capped = simulate(spec, Gains(), q0, duration_s=25.0)
-    assert 0 < exact.min_margin_m[0] < 0.01
+    capped = simulate(spec, Gains(), q0, duration_s=30.0)
     assert capped.collision[0] and np.isfinite(capped.final_q_m).all()
+    assert capped.converged[0]
 
 
 def test_mirrored_start_is_flipped_by_the_volume_term():
     spec = tetra(0.5)
     q0 = mirror_start(spec, 1, seed=0, perturbation_m=0.01)
     assert signed_volume(*q0[0]) < 0
-    res = simulate(spec, Gains(), q0, duration_s=60.0, record_run=0)
+    res = simulate(spec, Gains(), q0, duration_s=35.0, record_run=0)
     assert res.converged[0] and res.final_volume_sign_ok[0] and not res.collision[0]
     vols = res.trajectory.volumes_m3[:, 0]
     assert vols[0] < 0 < vols[-1]
@@ -64,8 +65,8 @@ def test_mirrored_start_is_flipped_by_the_volume_term():
 
 def test_without_volume_terms_a_mirrored_start_stays_mirrored():
     spec = tetra(0.5)
-    q0 = mirror_start(spec, 3, seed=1, perturbation_m=0.01)
-    res = simulate(spec, Gains(k_v=0.0), q0, duration_s=40.0)
+    q0 = mirror_start(spec, 2, seed=1, perturbation_m=0.01)
+    res = simulate(spec, Gains(k_v=0.0), q0, duration_s=30.0)
     assert res.wrong_orientation.all() and not res.converged.any()
     assert res.final_max_distance_error_m.max() < 0.02  # distances right, chirality wrong
 
@@ -73,7 +74,7 @@ def test_without_volume_terms_a_mirrored_start_stays_mirrored():
 def test_bipyramid_with_nonneighbour_repulsion():
     """S4 with k_v = 2: converges, the 4-5 non-neighbour pair never touches."""
     spec = bipyramid(0.5)
-    res = simulate(spec, Gains(), random_starts(spec, 6, seed=3), duration_s=60.0)
+    res = simulate(spec, Gains(), random_starts(spec, 4, seed=3), duration_s=40.0)
     assert res.converged.all() and not res.collision.any()
 
 

@@ -31,7 +31,8 @@ def test_from_shape_bipyramid_auto_tuples_and_repulsion_range():
     spec = bipyramid()
     assert spec.volumes.tolist() == [[0, 1, 2, 3], [0, 1, 2, 4]]
     np.testing.assert_allclose(spec.volumes_m3, [ALPHA, -ALPHA], rtol=1e-6)
-    assert spec.repulsion_range_m[3, 4] == pytest.approx(np.linalg.norm(BIPYRAMID[3] - BIPYRAMID[4]))
+    apexes = np.linalg.norm(BIPYRAMID[3] - BIPYRAMID[4])
+    assert spec.repulsion_range_m[3, 4] == pytest.approx(apexes)
     assert spec.repulsion_range_m[0, 1] == 0.0
     rep = validate(spec, Gains())
     assert rep.ok and rep.rigid

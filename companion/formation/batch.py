@@ -3,8 +3,8 @@
 State per run: q, p (N, 3). Integrator: classical RK4 at a fixed outer step (default
 dt = 0.01 s) with *step guarding* per run, so no step jumps across the barrier (pitfall 7.1):
 1. before a step, a run whose smallest pair margin m = min(r_ij - c_ij) is small is split into
-   2^L substeps with h <= 0.2 m / max(v_close, sqrt(2 max(k_a, k_r))) (closing speed and the
-   barrier's local stiffness ~ 2k/m^2), L <= ``max_refine``;
+   2^L substeps with h <= 0.2 m / max(v_close, sqrt(2 max(k_a, k_r))) (closing speed, and the
+   barrier's local stiffness ~ 2k/m^2 so that h omega <= 0.2), L <= ``max_refine``;
    (margins below the barrier epsilon count as epsilon: the guarded force is constant there);
 2. after a (sub)step, a run whose margin fell below half its value at the start of that step
    is redone as two half steps, recursively (total depth <= ``max_refine``).
@@ -190,12 +190,11 @@ def simulate(
         return qn, pn, (step_min, mn)
 
     def levels(qq, pp, m0):
-        """Substep level per run: 2^level substeps so that h <= 0.2 margin / max(closing
-        speed, sqrt(2 k) ) (the local barrier stiffness is ~2k / margin^2)."""
+        """Substep level per run: 2^level substeps so that h * closing speed <= margin / 5
+        and h * omega <= 0.2 with omega = sqrt(2 k) / margin (local barrier stiffness)."""
         v = pp[..., pj, :] - pp[..., pi, :]
         vmax = np.sqrt(np.einsum("...k,...k->...", v, v)).max(axis=-1) if len(pi) else 0.0
-        rate = np.maximum(vmax, stiff) / np.maximum(m0, floor)
-        n_sub = dt_s * rate / 0.2
+        n_sub = dt_s * 5.0 * np.maximum(vmax, stiff) / np.maximum(m0, floor)
         lv = np.ceil(np.log2(np.maximum(n_sub, 1.0)))
         return np.clip(lv, 0, max_refine).astype(int)
 
