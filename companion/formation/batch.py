@@ -3,8 +3,9 @@
 State per run: q, p (N, 3). Integrator: classical RK4 at a fixed outer step (default
 dt = 0.01 s) with *step guarding* per run, so no step jumps across the barrier (pitfall 7.1):
 1. before a step, a run whose smallest pair margin m = min(r_ij - c_ij) is small is split into
-   2^L substeps with h <= 0.2 m / max(v_close, sqrt(2 max(k_a, k_r))) (closing speed, and the
-   barrier's local stiffness ~ 2k/m^2 so that h omega <= 0.2), L <= ``max_refine``;
+   2^L substeps with h <= 0.2 m / max(v_close, sqrt(2 max(k_a, k_r))) (closing speed, and
+   the barrier's local stiffness ~ 2k/m^2 so that h omega <= 0.2), L <= ``max_refine``,
+   taken in lock-step rounds (each run with its own h);
    (margins below the barrier epsilon count as epsilon: the guarded force is constant there);
 2. after a (sub)step, a run whose margin fell below half its value at the start of that step
    is redone as two half steps, recursively (total depth <= ``max_refine``).
@@ -27,6 +28,7 @@ import numpy as np
 
 from .law import all_control_parts, clip_norm, saturate_parts
 from .spec import FormationSpec, Gains
+from .volume import cross
 
 Saturation = Literal["priority", "clip"]
 
@@ -101,7 +103,7 @@ def _volumes(spec: FormationSpec, q: np.ndarray) -> np.ndarray:
     if len(spec.volumes) == 0:
         return np.zeros(q.shape[:-2] + (0,))
     qa, qb, qc, qm = (q[..., spec.volumes[:, v], :] for v in range(4))
-    return np.einsum("...k,...k->...", qb - qa, np.cross(qc - qa, qm - qa)) / 6.0
+    return np.einsum("...k,...k->...", qb - qa, cross(qc - qa, qm - qa)) / 6.0
 
 
 def simulate(
@@ -117,7 +119,7 @@ def simulate(
     volume_tol: float = 0.02,
     record_run: int | None = None,
     record_every: int = 10,
-    max_refine: int = 10,
+    max_refine: int = 12,
     progress: Callable[[int, int], None] | None = None,
 ) -> BatchResult:
     """Simulate R runs of the closed loop q' = p, p' = u(q, p) at once (ENU m, s).
@@ -155,7 +157,9 @@ def simulate(
         r = np.sqrt(np.einsum("...k,...k->...", x, x))
         return r, r - pc
 
-    def rk4(qq: np.ndarray, pp: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    def rk4(qq: np.ndarray, pp: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Classical RK4 step, h per run (M,)."""
+        h = h[:, None, None]
         a1 = accel(qq, pp)
         q2, p2 = qq + 0.5 * h * pp, pp + 0.5 * h * a1
         a2 = accel(q2, p2)
@@ -171,54 +175,52 @@ def simulate(
     stiff = np.sqrt(2.0 * max(gains.k_a, gains.k_r, 1e-12))
     floor = max(gains.barrier_epsilon_m, 1e-6)  # below c + eps the guarded force is constant
 
+    def margin_of(qq: np.ndarray) -> np.ndarray:
+        _, m_all = margins(qq)
+        return m_all.min(axis=-1) if m_all.shape[-1] else np.full(len(qq), np.inf)
+
     def advance(qq, pp, m0, h, depth):
-        """One RK4 step of size h; runs whose margin halved are redone as two half steps."""
+        """One RK4 step of size h (M,); runs whose margin halved are redone as two halves."""
         nonlocal refined
         qn, pn = rk4(qq, pp, h)
-        _, mn_all = margins(qn)
-        mn = mn_all.min(axis=-1) if mn_all.shape[-1] else np.full(len(qq), np.inf)
+        mn = margin_of(qn)
         step_min = mn.copy()
         bad = (np.maximum(mn, floor) < 0.5 * np.maximum(m0, floor)) & np.isfinite(m0)
         if depth < max_refine and bad.any():
             idx = np.flatnonzero(bad)
             refined += len(idx)
-            qa, pa, ma = advance(qq[idx], pp[idx], m0[idx], h / 2, depth + 1)
-            qb, pb, mb = advance(qa, pa, ma[1], h / 2, depth + 1)
+            qa, pa, ma = advance(qq[idx], pp[idx], m0[idx], h[idx] / 2, depth + 1)
+            qb, pb, mb = advance(qa, pa, ma[1], h[idx] / 2, depth + 1)
             qn[idx], pn[idx] = qb, pb
             step_min[idx] = np.minimum(ma[0], mb[0])
             mn[idx] = mb[1]
         return qn, pn, (step_min, mn)
 
-    def levels(qq, pp, m0):
-        """Substep level per run: 2^level substeps so that h * closing speed <= margin / 5
-        and h * omega <= 0.2 with omega = sqrt(2 k) / margin (local barrier stiffness)."""
+    def substeps(qq, pp, m0):
+        """Substeps per run (a power of two) so that h * closing speed <= margin / 5 and
+        h * omega <= 0.2 with omega = sqrt(2 k) / margin (local barrier stiffness)."""
+        if not len(pi):
+            return np.ones(len(qq), int)
         v = pp[..., pj, :] - pp[..., pi, :]
-        vmax = np.sqrt(np.einsum("...k,...k->...", v, v)).max(axis=-1) if len(pi) else 0.0
+        vmax = np.sqrt(np.einsum("...k,...k->...", v, v)).max(axis=-1)
         n_sub = dt_s * 5.0 * np.maximum(vmax, stiff) / np.maximum(m0, floor)
-        lv = np.ceil(np.log2(np.maximum(n_sub, 1.0)))
-        return np.clip(lv, 0, max_refine).astype(int)
+        lv = np.clip(np.ceil(np.log2(np.maximum(n_sub, 1.0))), 0, max_refine)
+        return (2 ** lv.astype(int)).astype(int)
 
     def guarded_step(qq, pp, m0):
+        """Advance every run by dt_s; refined runs take their substeps in lock-step rounds."""
         nonlocal refined
-        lv = levels(qq, pp, m0) if len(pi) else np.zeros(len(qq), int)
-        easy = lv == 0
-        if easy.all():
-            return advance(qq, pp, m0, dt_s, 0)
-        qn, pn = qq.copy(), pp.copy()
-        smin, mn = m0.copy(), m0.copy()
-        if easy.any():
-            idx = np.flatnonzero(easy)
-            a, b, (c1, c2) = advance(qq[idx], pp[idx], m0[idx], dt_s, 0)
-            qn[idx], pn[idx], smin[idx], mn[idx] = a, b, c1, c2
-        for level in np.unique(lv[~easy]):
-            idx = np.flatnonzero(lv == level)
-            refined += len(idx)
-            a, b, m_i = qq[idx], pp[idx], m0[idx]
-            s_i = m_i.copy()
-            for _ in range(2**level):
-                a, b, (c1, m_i) = advance(a, b, m_i, dt_s / 2**level, level)
-                s_i = np.minimum(s_i, c1)
-            qn[idx], pn[idx], smin[idx], mn[idx] = a, b, s_i, m_i
+        n = substeps(qq, pp, m0)
+        h = dt_s / n
+        if (n == 1).all():
+            return advance(qq, pp, m0, h, 0)
+        refined += int((n > 1).sum())
+        qn, pn, mn, smin = qq.copy(), pp.copy(), m0.copy(), m0.copy()
+        for k in range(int(n.max())):
+            idx = np.flatnonzero(n > k)
+            a, b, (c1, c2) = advance(qn[idx], pn[idx], mn[idx], h[idx], 0)
+            qn[idx], pn[idx], mn[idx] = a, b, c2
+            smin[idx] = np.minimum(smin[idx], c1)
         return qn, pn, (smin, mn)
 
     steps = int(round(duration_s / dt_s))

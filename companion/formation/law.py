@@ -15,6 +15,7 @@ Coincident agents (r < 1e-12 m) are separated along the fixed unit vector
 
 from __future__ import annotations
 
+import math
 import weakref
 from dataclasses import dataclass
 
@@ -22,7 +23,7 @@ import numpy as np
 
 from .potentials import edge_force_magnitude, repulsion_force_magnitude
 from .spec import VOLUME_POTENTIALS, FormationSpec, Gains
-from .volume import volume_gradients
+from .volume import cross, volume_gradients
 
 #: Separation direction for coincident agents (unit vector, ENU), see the module docstring.
 SEPARATION_AXIS = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
@@ -81,19 +82,10 @@ def volume_potential_value(err_m3: np.ndarray, gains: Gains) -> np.ndarray:
 # ------------------------------------------------------------ one agent
 @dataclass(frozen=True)
 class _AgentTable:
-    nb: np.ndarray
-    nb_d: np.ndarray
-    nb_c: np.ndarray
-    nb_sign: np.ndarray
-    nn: np.ndarray
-    nn_R: np.ndarray
-    nn_c: np.ndarray
-    nn_sign: np.ndarray
-    tup: np.ndarray  # (K, 4) index tuples containing i
-    slot: np.ndarray  # (K,) position of i in each
-    alpha: np.ndarray  # (K,) alpha*
-    others: np.ndarray
-    others_c: np.ndarray
+    nb: tuple  # ((j, d_ij, c_ij, sign), ...) neighbours
+    nn: tuple  # ((j, R_ij, c_ij, sign), ...) non-neighbours with R_ij > c_ij
+    tup: tuple  # ((members (4,), slot of i, alpha*), ...) tuples containing i
+    others: tuple  # ((j, c_ij), ...) every other agent (for the margin)
 
 
 _agent_cache: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -107,28 +99,25 @@ def _agent_table(spec: FormationSpec, i: int) -> _AgentTable:
     t = per.get(i)
     if t is None:
         c = spec.collision_distance_m[i]
-        nb = spec.neighbours(i)
-        others = np.array([j for j in range(spec.n) if j != i], int)
-        nn = np.array(
-            [j for j in others if not spec.is_edge[i, j] and spec.repulsion_range_m[i, j] > c[j]],
-            int,
-        )
-        ts = spec.tuples_of(i)
-        tup = spec.volumes[ts].reshape(-1, 4)
+        R = spec.repulsion_range_m[i]
+        D = spec.desired_distance_m[i]
+        others = [j for j in range(spec.n) if j != i]
         t = _AgentTable(
-            nb=nb,
-            nb_d=spec.desired_distance_m[i, nb],
-            nb_c=c[nb],
-            nb_sign=np.where(nb > i, 1.0, -1.0),
-            nn=nn,
-            nn_R=spec.repulsion_range_m[i, nn] if len(nn) else np.zeros(0),
-            nn_c=c[nn] if len(nn) else np.zeros(0),
-            nn_sign=np.where(nn > i, 1.0, -1.0),
-            tup=tup,
-            slot=np.argmax(tup == i, axis=1) if len(tup) else np.zeros(0, int),
-            alpha=spec.volumes_m3[ts],
-            others=others,
-            others_c=c[others],
+            nb=tuple(
+                (int(j), float(D[j]), float(c[j]), 1.0 if j > i else -1.0)
+                for j in spec.neighbours(i)
+            ),
+            nn=tuple(
+                (j, float(R[j]), float(c[j]), 1.0 if j > i else -1.0)
+                for j in others
+                if not spec.is_edge[i, j] and R[j] > c[j]
+            ),
+            tup=tuple(
+                (tuple(int(v) for v in spec.volumes[s]),
+                 int(np.argmax(spec.volumes[s] == i)), float(spec.volumes_m3[s]))
+                for s in spec.tuples_of(i)
+            ),
+            others=tuple((j, float(c[j])) for j in others),
         )
         per[i] = t
     return t
@@ -139,6 +128,26 @@ def _units(rel: np.ndarray, r: np.ndarray, sign: np.ndarray) -> np.ndarray:
     safe = np.where(r > _TINY, r, 1.0)
     u = rel / safe[..., None]
     return np.where((r > _TINY)[..., None], u, sign[..., None] * SEPARATION_AXIS)
+
+
+_AX = tuple(float(v) for v in SEPARATION_AXIS)
+
+
+def _cross(a: tuple, b: tuple) -> tuple:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _sub(a: tuple, b: tuple) -> tuple:
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _pair_force(x: tuple, mag: float, sign: float) -> tuple:
+    r = math.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+    if r > _TINY:
+        k = mag / r
+        return (k * x[0], k * x[1], k * x[2])
+    k = mag * sign
+    return (k * _AX[0], k * _AX[1], k * _AX[2])
 
 
 def agent_control(
@@ -153,70 +162,94 @@ def agent_control(
     ``rel_pos_m``: (N, 3), row j = q_j - q_i in ENU metres as agent i senses it; NaN rows are
     unknown/stale (their terms are skipped and, if agent i needs them, listed in ``missing``);
     row i is ignored. Non-neighbours are repelled when r_ij < R_ij (E8). ``velocity_mps``: the
-    agent's own ENU velocity. Uses nothing else.
+    agent's own ENU velocity. Uses nothing else. (Scalar code: the per-agent sums are small,
+    so plain floats beat numpy here; :func:`all_controls` is the vectorised equivalent.)
     """
     t = _agent_table(spec, i)
-    rel = np.array(rel_pos_m, dtype=float)
-    rel[i] = 0.0
-    known = np.isfinite(rel).all(axis=1)
-    eps = gains.barrier_epsilon_m
+    rows = np.asarray(rel_pos_m, dtype=float).tolist()
+    rows[i] = [0.0, 0.0, 0.0]
+    known = [v[0] == v[0] and v[1] == v[1] and v[2] == v[2] for v in rows]  # NaN != NaN
+    eps = max(float(gains.barrier_epsilon_m), 1e-6)
     missing: set[int] = set()
     violation = False
+    att = [0.0, 0.0, 0.0]
+    rep = [0.0, 0.0, 0.0]
+    nnr = [0.0, 0.0, 0.0]
+    vol = [0.0, 0.0, 0.0]
+    ka, kr, kv = float(gains.k_a), float(gains.k_r), float(gains.k_v)
 
-    att = np.zeros(3)
-    rep = np.zeros(3)
-    if len(t.nb):
-        k = known[t.nb]
-        missing.update(t.nb[~k].tolist())
-        x = rel[t.nb[k]]
-        r = np.linalg.norm(x, axis=1)
-        d, c = t.nb_d[k], t.nb_c[k]
-        mag = gains.k_a * edge_force_magnitude(r, d, c, eps)
-        f = mag[:, None] * _units(x, r, t.nb_sign[k])
-        att = f[mag > 0].sum(axis=0)
-        rep = f[mag < 0].sum(axis=0)
-        violation = bool(np.any(r <= c + eps))
+    for j, d, c, sign in t.nb:
+        if not known[j]:
+            missing.add(j)
+            continue
+        x = rows[j]
+        r = math.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+        if r <= c + eps:
+            violation = True
+        re = r if r > c + eps else c + eps
+        mag = ka * (re - d) / ((d - c) * (re - c))
+        f = _pair_force(x, mag, sign)
+        acc = att if mag > 0 else rep
+        acc[0] += f[0]
+        acc[1] += f[1]
+        acc[2] += f[2]
 
-    nnr = np.zeros(3)
-    if len(t.nn) and gains.k_r != 0.0:
-        k = known[t.nn]
-        x = rel[t.nn[k]]
-        r = np.linalg.norm(x, axis=1)
-        c = t.nn_c[k]
-        mag = gains.k_r * repulsion_force_magnitude(r, t.nn_R[k], c, eps)
-        nnr = (mag[:, None] * _units(x, r, t.nn_sign[k])).sum(axis=0)
-        violation = violation or bool(np.any(r <= c + eps))
+    if kr != 0.0:
+        for j, R, c, sign in t.nn:
+            if not known[j]:
+                continue
+            x = rows[j]
+            r = math.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+            if r >= R:
+                continue
+            if r <= c + eps:
+                violation = True
+            re = r if r > c + eps else c + eps
+            mag = min(kr * (re - R) / ((R - c) * (re - c)), 0.0)
+            f = _pair_force(x, mag, sign)
+            nnr[0] += f[0]
+            nnr[1] += f[1]
+            nnr[2] += f[2]
 
-    vol = np.zeros(3)
-    if len(t.tup):
-        ok = known[t.tup].all(axis=1)
-        for row in t.tup[~ok]:
-            missing.update(int(v) for v in row if not known[v])
-        if gains.k_v != 0.0 and ok.any():
-            tup, slot = t.tup[ok], t.slot[ok]
-            X = rel[tup]  # (K, 4, 3)
-            g = volume_gradients(X[:, 0], X[:, 1], X[:, 2], X[:, 3])
-            a_now = np.einsum(
-                "kc,kc->k", X[:, 1] - X[:, 0], np.cross(X[:, 2] - X[:, 0], X[:, 3] - X[:, 0])
-            ) / 6.0
-            gi = np.stack(g, axis=1)[np.arange(len(slot)), slot]  # (K, 3)
-            vol = -(gains.k_v * volume_slope(a_now - t.alpha[ok], gains))[:, None] * gi
-            vol = vol.sum(axis=0)
+    for members, slot, a_star in t.tup:
+        if not all(known[v] for v in members):
+            missing.update(v for v in members if not known[v])
+            continue
+        if kv == 0.0:
+            continue
+        Xa, Xb, Xc, Xm = (rows[v] for v in members)
+        ab, ac, am = _sub(Xb, Xa), _sub(Xc, Xa), _sub(Xm, Xa)
+        cr = _cross(ac, am)
+        alpha = (ab[0] * cr[0] + ab[1] * cr[1] + ab[2] * cr[2]) / 6.0
+        if slot == 0:
+            g = _cross(_sub(Xm, Xb), _sub(Xc, Xb))
+        elif slot == 1:
+            g = cr
+        elif slot == 2:
+            g = _cross(am, ab)
+        else:
+            g = _cross(ab, ac)
+        w = -kv * float(volume_slope(alpha - a_star, gains)) / 6.0
+        vol[0] += w * g[0]
+        vol[1] += w * g[1]
+        vol[2] += w * g[2]
 
-    damp = -gains.k_d * np.asarray(velocity_mps, dtype=float)
-    kk = known[t.others]
-    if kk.any():
-        margin = float((np.linalg.norm(rel[t.others[kk]], axis=1) - t.others_c[kk]).min())
-    else:
-        margin = float("inf")
-    total = att + rep + nnr + vol + damp
+    margin = math.inf
+    for j, c in t.others:
+        if known[j]:
+            x = rows[j]
+            m = math.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2]) - c
+            if m < margin:
+                margin = m
+    damp = -float(gains.k_d) * np.asarray(velocity_mps, dtype=float)
+    att_a, rep_a, nnr_a, vol_a = np.array(att), np.array(rep), np.array(nnr), np.array(vol)
     return ControlTerms(
-        edge_attraction=att,
-        edge_repulsion=rep,
-        nonneighbour_repulsion=nnr,
-        volume=vol,
+        edge_attraction=att_a,
+        edge_repulsion=rep_a,
+        nonneighbour_repulsion=nnr_a,
+        volume=vol_a,
         damping=damp,
-        total=total,
+        total=att_a + rep_a + nnr_a + vol_a + damp,
         min_margin_m=margin,
         barrier_violation=violation,
         missing=tuple(sorted(missing)),
@@ -325,7 +358,7 @@ def _batch_table(spec: FormationSpec) -> _BatchTable:
 
 def _scatter(B: np.ndarray, F: np.ndarray) -> np.ndarray:
     """(N, K) @ (..., K, 3) -> (..., N, 3)."""
-    return np.moveaxis(np.tensordot(B, F, axes=([1], [-2])), 0, -2)
+    return np.matmul(B, F)
 
 
 def all_control_parts(
@@ -360,7 +393,7 @@ def all_control_parts(
     if len(t.tup) and gains.k_v != 0.0:
         qa, qb, qc, qm = (q[..., t.tup[:, v], :] for v in range(4))
         g = volume_gradients(qa, qb, qc, qm)
-        a_now = np.einsum("...k,...k->...", qb - qa, np.cross(qc - qa, qm - qa)) / 6.0
+        a_now = np.einsum("...k,...k->...", qb - qa, cross(qc - qa, qm - qa)) / 6.0
         w = -gains.k_v * volume_slope(a_now - t.alpha, gains)
         G = np.concatenate([w[..., None] * gv for gv in g], axis=-2)
         oth = oth + _scatter(t.B_v, G)
@@ -392,6 +425,6 @@ def potential(spec: FormationSpec, gains: Gains, q: np.ndarray) -> np.ndarray:
         P = P + gains.k_r * psi(r, t.nR, t.nc).sum(axis=-1)
     if len(t.tup):
         qa, qb, qc, qm = (q[..., t.tup[:, v], :] for v in range(4))
-        a_now = np.einsum("...k,...k->...", qb - qa, np.cross(qc - qa, qm - qa)) / 6.0
+        a_now = np.einsum("...k,...k->...", qb - qa, cross(qc - qa, qm - qa)) / 6.0
         P = P + gains.k_v * volume_potential_value(a_now - t.alpha, gains).sum(axis=-1)
     return P

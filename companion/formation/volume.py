@@ -10,12 +10,19 @@ from __future__ import annotations
 import numpy as np
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis (..., 3); faster than np.cross for small arrays."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=-1)
+
+
 def signed_volume(qi: np.ndarray, qj: np.ndarray, qk: np.ndarray, qm: np.ndarray) -> np.ndarray:
     """Signed volume alpha_ijkm (eq. 3) of four points (..., 3) in metres -> (...) m^3."""
     a = np.asarray(qj, float) - qi
     b = np.asarray(qk, float) - qi
     c = np.asarray(qm, float) - qi
-    return np.einsum("...k,...k->...", a, np.cross(b, c)) / 6.0
+    return np.einsum("...k,...k->...", a, cross(b, c)) / 6.0
 
 
 def volume_gradients(
@@ -30,10 +37,10 @@ def volume_gradients(
     rij = np.asarray(qj, float) - qi
     rik = np.asarray(qk, float) - qi
     rim = np.asarray(qm, float) - qi
-    gj = np.cross(rik, rim) / 6.0
-    gk = np.cross(rim, rij) / 6.0
-    gm = np.cross(rij, rik) / 6.0
-    gi = np.cross(rim - rij, rik - rij) / 6.0
+    gj = cross(rik, rim) / 6.0
+    gk = cross(rim, rij) / 6.0
+    gm = cross(rij, rik) / 6.0
+    gi = cross(rim - rij, rik - rij) / 6.0
     return gi, gj, gk, gm
 
 
