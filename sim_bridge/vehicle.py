@@ -113,6 +113,7 @@ class LoopStats:
     skipped_s: float = 0.0  # simulated time dropped by those skips
     max_lag_s: float = 0.0  # largest lag of a tick behind its wall-clock time
     late_ticks: int = 0  # ticks that started more than one tick period late
+    late_10ms_ticks: int = 0  # ticks that started more than 10 ms late
     wall_s: float = 0.0
     busy_s: float = 0.0  # time spent working (not waiting)
 
@@ -126,6 +127,7 @@ class RealTimeLoop:
         self.dt = 1.0 / tick_hz
         self.max_lag_s = max_lag_s
         self.stats = LoopStats()
+        self.sim_t = 0.0  # the vehicles' clock [s]; continues across run() calls
         self._sel = selectors.DefaultSelector()
         for v in self.vehicles:
             for s in v.sockets:
@@ -142,7 +144,7 @@ class RealTimeLoop:
         st = self.stats
         t0 = time.monotonic()
         next_wall = t0
-        sim_t = 0.0
+        sim_t = self.sim_t
         end = math.inf if duration_s is None else t0 + duration_s
         busy0 = time.process_time()
         while not should_stop():
@@ -157,6 +159,8 @@ class RealTimeLoop:
                 st.max_lag_s = lag
             if lag > dt:
                 st.late_ticks += 1
+                if lag > 0.01:
+                    st.late_10ms_ticks += 1
             if lag > self.max_lag_s:
                 skip = math.floor(lag / dt)
                 sim_t += skip * dt
@@ -172,6 +176,7 @@ class RealTimeLoop:
             st.ticks += 1
             for v in self.vehicles:
                 v.service(sim_t)
+        self.sim_t = sim_t
         st.wall_s += time.monotonic() - t0
         st.busy_s += time.process_time() - busy0
         return st
