@@ -21,7 +21,7 @@ there until the end; the convergence time is the first sample time after which t
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -67,6 +67,8 @@ class BatchResult:
     final_p_mps: np.ndarray  # (R, N, 3)
     refined_steps: int  # number of (run, step) pairs that needed substeps
     trajectory: Trajectory | None
+    barrier_epsilon_used_m: float = 0.0  # the barrier epsilon actually simulated
+    diverged: np.ndarray | None = None  # bool: the state became non-finite (should not happen)
 
     @property
     def runs(self) -> int:
@@ -88,6 +90,8 @@ class BatchResult:
             "max_final_volume_error_m3": float(self.final_max_volume_error_m3.max()),
             "min_margin_m": float(self.min_margin_m.min()),
             "refined_steps": int(self.refined_steps),
+            "diverged": int(self.diverged.sum()) if self.diverged is not None else 0,
+            "barrier_epsilon_used_m": self.barrier_epsilon_used_m,
         }
 
 
@@ -119,7 +123,7 @@ def simulate(
     volume_tol: float = 0.02,
     record_run: int | None = None,
     record_every: int = 10,
-    max_refine: int = 12,
+    max_refine: int = 16,
     progress: Callable[[int, int], None] | None = None,
 ) -> BatchResult:
     """Simulate R runs of the closed loop q' = p, p' = u(q, p) at once (ENU m, s).
@@ -130,6 +134,9 @@ def simulate(
     "clip" (plain norm clipping of the total, which can cancel the repulsion). Volume terms
     off: pass ``Gains(k_v=0)``. ``record_run``: index of a run whose trajectory is kept,
     every ``record_every`` steps. ``progress(step, steps)`` is called about 100 times.
+    ``gains.barrier_epsilon_m`` below dt * 5 sqrt(2 max(k_a, k_r)) / 2^max_refine (1.1e-6 m
+    by default) is raised to that value, the finest barrier the substeps resolve
+    (``barrier_epsilon_used_m``).
     """
     q = np.array(q0_m, dtype=float)
     if q.ndim == 2:
@@ -141,6 +148,12 @@ def simulate(
     if saturation not in ("priority", "clip"):
         raise ValueError(f"saturation {saturation!r}: use 'priority' or 'clip'")
     pi, pj, pc, e_pair = _pair_tables(spec)
+    # The finest substep dt / 2^max_refine can only resolve the barrier down to this margin;
+    # a smaller barrier_epsilon_m would make explicit RK4 unstable there, so it is raised.
+    resolvable = dt_s * 5.0 * np.sqrt(2.0 * max(gains.k_a, gains.k_r, 1e-12)) / 2.0**max_refine
+    eps_used = max(float(gains.barrier_epsilon_m), float(resolvable))
+    if eps_used != gains.barrier_epsilon_m:
+        gains = replace(gains, barrier_epsilon_m=eps_used)
     d = np.asarray(spec.distances_m)
     a_star = np.asarray(spec.volumes_m3)
 
@@ -204,6 +217,7 @@ def simulate(
         v = pp[..., pj, :] - pp[..., pi, :]
         vmax = np.sqrt(np.einsum("...k,...k->...", v, v)).max(axis=-1)
         n_sub = dt_s * 5.0 * np.maximum(vmax, stiff) / np.maximum(m0, floor)
+        n_sub = np.nan_to_num(n_sub, nan=2.0**max_refine, posinf=2.0**max_refine)
         lv = np.clip(np.ceil(np.log2(np.maximum(n_sub, 1.0))), 0, max_refine)
         return (2 ** lv.astype(int)).astype(int)
 
@@ -298,6 +312,8 @@ def simulate(
         final_p_mps=p,
         refined_steps=refined,
         trajectory=traj,
+        barrier_epsilon_used_m=eps_used,
+        diverged=~np.isfinite(q).all(axis=(1, 2)),
     )
 
 
