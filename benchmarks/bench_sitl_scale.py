@@ -9,7 +9,8 @@ starts = the target shape lifted 3 m plus a 0.15 m random perturbation), runs
 "Real time" means: the run succeeded, every agent's control loop held >= 95 % of the nominal rate
 and every agent's neighbour-age p99 stayed under 100 ms.
 
-Run:  python benchmarks/bench_sitl_scale.py --agents 4 8 12 16 [--vehicles-in-one-process]
+Run:  python benchmarks/bench_sitl_scale.py --agents 4 8 12 16 [--vehicle-mode auto|one|per-agent]
+      [--rate-hz 50] [--vehicle-tick-hz HZ]
 Loopback only. Default ports: emulator instances from 12, Zenoh ports from 17740.
 """
 
@@ -114,8 +115,13 @@ def run_one(n: int, args: argparse.Namespace, work: Path) -> dict:
         "--instance-base", str(args.instance_base), "--zenoh-base-port", str(args.zenoh_base_port),
         "--no-progress", "--no-plots",
     ]  # fmt: skip
-    if args.vehicles_in_one_process:
+    if args.vehicles_in_one_process or args.vehicle_mode == "one":
         cmd.append("--vehicles-in-one-process")
+    elif args.vehicle_mode == "per-agent":
+        cmd.append("--vehicle-per-process")
+    if args.vehicle_tick_hz is not None:
+        cmd += ["--vehicle-tick-hz", str(args.vehicle_tick_hz)]
+    load0 = os.getloadavg()[0]
     env = dict(os.environ, PYTHONPATH=str(REPO))
     b0, t0 = machine_busy()
     w0 = time.monotonic()
@@ -139,7 +145,8 @@ def run_one(n: int, args: argparse.Namespace, work: Path) -> dict:
     try:
         rep = json.loads((out / "report.json").read_text())
     except (OSError, ValueError):
-        return {"agents": n, "ok": False, "reason": (stderr or stdout).strip()[-300:]}
+        return {"agents": n, "ok": False, "reason": (stderr or stdout).strip()[-300:],
+                "load_avg_1min_before_after": [round(load0, 2), round(os.getloadavg()[0], 2)]}
     per = rep["per_agent"].values()
     rates = [a["control_rate_hz"] for a in per if a.get("control_rate_hz") is not None]
     ages = [a["neighbour_age_ms_p99"] for a in per if a.get("neighbour_age_ms_p99") is not None]
@@ -157,6 +164,10 @@ def run_one(n: int, args: argparse.Namespace, work: Path) -> dict:
         "max_nbr_age_p99_ms": max(ages) if ages else None,
         "wall_s": round(wall, 1),
         "machine_cpu_busy": round((b1 - b0) / max(t1 - t0, 1.0), 3),
+        "load_avg_1min_before_after": [round(load0, 2), round(os.getloadavg()[0], 2)],
+        "vehicles_in_one_process": rep.get("vehicles_in_one_process"),
+        "convergence_time_s": rep.get("convergence_time_s"),
+        "min_margin_m": rep.get("min_margin_m"),
         "cpu_per_process_pct": {
             role: round(100.0 * float(np.mean(v)) / flight, 1) for role, v in by_role.items()
         },
@@ -179,7 +190,12 @@ def main() -> int:
     ap.add_argument("--hold-s", type=float, default=15.0)
     ap.add_argument("--instance-base", type=int, default=12)
     ap.add_argument("--zenoh-base-port", type=int, default=17740)
-    ap.add_argument("--vehicles-in-one-process", action="store_true")
+    ap.add_argument("--vehicles-in-one-process", action="store_true",
+                    help="same as --vehicle-mode one")
+    ap.add_argument("--vehicle-mode", choices=("auto", "one", "per-agent"), default="auto",
+                    help="emulator processes: sim-bridge fly's automatic choice (one process "
+                    "from 8 agents), one swarm process, or one process per agent")
+    ap.add_argument("--vehicle-tick-hz", type=float, default=None)
     ap.add_argument("--keep", type=Path, default=None, help="keep the runs in this directory")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_sitl_") as tmp:

@@ -48,6 +48,9 @@ FAILURE_GRACE_S = 10.0  # after one companion fails, time the others get to fini
 STOP_GRACE_S = 5.0  # SIGTERM -> SIGKILL
 VEHICLE_READY_TIMEOUT_S = 30.0  # emulators print "... ready" once bound
 COMPANION_STAGGER_S = 0.25  # delay between companion starts
+ONE_PROCESS_FROM_N = 8  # auto vehicle mode: one `sim-bridge swarm` process from this many agents
+SWARM_TICK_HZ = 100.0  # auto emulator tick in that mode (the 50 Hz streams still fit: 2 ticks)
+SWARM_NICE = -5  # best-effort scheduling boost of the swarm process (needs CAP_SYS_NICE)
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -71,7 +74,8 @@ class FlyOptions:
     instance_base: int = 0
     zenoh_base_port: int | None = None  # None: the mission's [transport] base_port
     progress: str = "live"  # "live" (rich table), "lines" (phase changes as lines), "off"
-    vehicles_in_one_process: bool = False
+    vehicles_in_one_process: bool | None = False  # None: auto (one process from 8 agents)
+    vehicle_tick_hz: float | None = None  # None: emulator default (250), 100 in auto swarm mode
     plots: bool = True
     python: str = sys.executable
 
@@ -396,7 +400,14 @@ class Launcher:
                 "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
                 "--homes", ";".join(f"{la:.9f},{lo:.9f},{al:.3f}" for la, lo, al in homes),
             ]  # fmt: skip
-            self._start("swarm", None, cmd, "vehicles.log", "vehicles.log")
+            if self.opts.vehicle_tick_hz is not None:
+                cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
+            child = self._start("swarm", None, cmd, "vehicles.log", "vehicles.log")
+            # One loop carries every vehicle: under CPU contention a fair share of the CPU is
+            # too little for it, and a stalled swarm freezes every vehicle's telemetry at once.
+            # The emulator stands for the physical world, so it goes first where allowed.
+            with contextlib.suppress(OSError, AttributeError):
+                os.setpriority(os.PRIO_PROCESS, child.pid, SWARM_NICE)
             return
         for i, (agent, (lat, lon, alt)) in enumerate(zip(self.ids, homes, strict=True)):
             cmd = [
@@ -404,6 +415,8 @@ class Launcher:
                 "--home", f"{lat:.9f},{lon:.9f},{alt:.3f}",
                 "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
             ]  # fmt: skip
+            if self.opts.vehicle_tick_hz is not None:
+                cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
             self._start("vehicle", agent, cmd, f"vehicle_{agent}.log", f"vehicle_{agent}.log")
 
     def start_companions(self) -> None:
@@ -636,10 +649,23 @@ def make_report(
     return report, paths
 
 
+def resolve_vehicle_mode(mission: Any, opts: FlyOptions) -> None:
+    """Auto vehicle mode (``vehicles_in_one_process=None``): one ``sim-bridge swarm`` process at
+    ``SWARM_TICK_HZ`` from ``ONE_PROCESS_FROM_N`` agents (each extra vehicle then costs ~2.5 % of
+    a core instead of ~8 % for a process of its own), one process per vehicle below."""
+    if opts.vehicles_in_one_process is None:
+        opts.vehicles_in_one_process = len(mission.agents) >= ONE_PROCESS_FROM_N
+        if opts.vehicles_in_one_process and opts.vehicle_tick_hz is None:
+            opts.vehicle_tick_hz = SWARM_TICK_HZ
+    if opts.vehicles_in_one_process and not swarm_available():
+        opts.vehicles_in_one_process = False
+
+
 def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
     """Fly a mission end to end; always writes report.json; never leaves a process behind."""
     mission, geometry = load_for_flight(opts.mission_path)
     check_options(mission, opts)
+    resolve_vehicle_mode(mission, opts)
     if opts.timeout_s is None:
         opts.timeout_s = default_timeout_s(mission)
     out_dir = opts.out_dir or default_out_dir(mission.mission.name)
@@ -717,6 +743,7 @@ def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
             "instance_base": opts.instance_base,
             "zenoh_base_port": opts.zenoh_base_port,
             "vehicles_in_one_process": opts.vehicles_in_one_process,
+            "vehicle_tick_hz": opts.vehicle_tick_hz,
             "launcher_reason": reason,
         },
     )

@@ -80,8 +80,12 @@ class MavsdkLink:
 
     ``url``: ``udpin://HOST:PORT`` (or ``udpout://``); ``origin``: mission origin;
     ``autopilot``: ``"auto" | "px4" | "ardupilot"``; ``link_timeout_s``: telemetry silence that
-    counts as a lost link; ``stale_setpoint_s``: age after which the watchdog replaces an
-    acceleration by zero velocity; ``command_timeout_s``: bound on each MAVSDK request.
+    counts as a lost link once offboard control has been started; ``preflight_link_timeout_s``:
+    the same before the first successful ``start_offboard()`` (the autopilot, not the companion,
+    is flying the vehicle then: a longer bound rides out CPU starvation on a loaded SITL host
+    without ever delaying a reaction while the companion commands); ``stale_setpoint_s``: age
+    after which the watchdog replaces an acceleration by zero velocity; ``command_timeout_s``:
+    bound on each MAVSDK request.
     """
 
     def __init__(
@@ -91,6 +95,7 @@ class MavsdkLink:
         autopilot: str = "auto",
         *,
         link_timeout_s: float = 1.0,
+        preflight_link_timeout_s: float = 3.0,
         stale_setpoint_s: float = 0.3,
         command_timeout_s: float = 6.0,
     ) -> None:
@@ -100,6 +105,8 @@ class MavsdkLink:
         self._requested_autopilot = autopilot
         self.autopilot: str = autopilot if autopilot != "auto" else "unknown"
         self.link_timeout_s = float(link_timeout_s)
+        self.preflight_link_timeout_s = max(float(preflight_link_timeout_s), self.link_timeout_s)
+        self._ever_offboard = False  # strict link_timeout_s from the first offboard start on
         self.stale_setpoint_s = float(stale_setpoint_s)
         self.command_timeout_s = float(command_timeout_s)
 
@@ -215,8 +222,7 @@ class MavsdkLink:
         self._connected = True
         self._last_rx_ns = time.monotonic_ns()
         await self._call("connect: plugins", self._make_plugins, 5.0)
-        if self.autopilot == "ardupilot":
-            await self._request_streams()
+        await self._request_streams()
         self._watchdog = threading.Thread(
             target=self._watchdog_run, name="mavsdk-link-watchdog", daemon=True
         )
@@ -243,16 +249,24 @@ class MavsdkLink:
         raw.subscribe_is_connected(self._on_connected)
 
     async def _request_streams(self) -> None:
-        """ArduPilot streams almost nothing until asked (SET_MESSAGE_INTERVAL per message)."""
+        """Ask for the telemetry the companion uses, at the rate it needs (SET_MESSAGE_INTERVAL
+        per message; ArduPilot streams almost nothing until asked, PX4's onboard profile sends
+        more than needed). The 50 Hz local position feeds the control loop; the global position
+        only refines the slowly varying local->mission offset (5 Hz); the attitude only gives
+        the yaw held in velocity setpoints (5 Hz, the quaternion stream 1 Hz). On a 2-core SITL
+        host every message costs CPU on both ends (emulator, MAVSDK parser, Python callback)."""
         t = self._telem
         for name, fn, hz in (
             ("position_velocity_ned", t.set_rate_position_velocity_ned, 50.0),
-            ("position", t.set_rate_position, 20.0),
-            ("attitude_euler", t.set_rate_attitude_euler, 20.0),
+            ("position", t.set_rate_position, 5.0),
+            ("attitude_euler", t.set_rate_attitude_euler, 5.0),
+            ("attitude_quaternion", t.set_rate_attitude_quaternion, 1.0),
             ("in_air", t.set_rate_in_air, 5.0),
             ("landed_state", t.set_rate_landed_state, 5.0),
             ("health", t.set_rate_health, 5.0),
         ):
+            if self.autopilot == "px4" and name in ("in_air", "landed_state", "health"):
+                continue  # PX4's defaults for these are already at or below these rates
             try:
                 await self._call(f"set_rate_{name}", lambda fn=fn, hz=hz: fn(hz), 3.0)
             except LinkError as e:
@@ -399,7 +413,8 @@ class MavsdkLink:
         if self._system is None:
             return None
         silence = (time.monotonic_ns() - self._last_rx_ns) * 1e-9
-        if silence > self.link_timeout_s:
+        bound = self.link_timeout_s if self._ever_offboard else self.preflight_link_timeout_s
+        if silence > bound:
             return f"link_lost: no telemetry from the vehicle for {silence:.1f} s"
         if not self._connected:
             return "link_lost: MAVSDK reports the vehicle disconnected (no HEARTBEAT for 3 s)"
@@ -482,6 +497,7 @@ class MavsdkLink:
             self._offboard_lost = None
             self._offboard_active = True
             self._accel_sent_ns = 0
+            self._ever_offboard = True
 
     def _check_can_command(self, what: str) -> None:
         self._require(what)

@@ -50,8 +50,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "mission's [transport] base_port)",
     )  # fmt: skip
     p.add_argument(
-        "--vehicles-in-one-process", action="store_true",
-        help="run all emulated vehicles in one `sim-bridge swarm` process",
+        "--vehicles-in-one-process", action="store_const", const=True, default=None,
+        dest="vehicles_in_one_process",
+        help="run all emulated vehicles in one `sim-bridge swarm` process (default: auto, one "
+        "process from 8 agents at a 100 Hz emulator tick, else one process per vehicle)",
+    )  # fmt: skip
+    p.add_argument(
+        "--vehicle-per-process", action="store_const", const=False,
+        dest="vehicles_in_one_process",
+        help="one `sim-bridge vehicle` process per agent, whatever the agent count",
+    )  # fmt: skip
+    p.add_argument(
+        "--vehicle-tick-hz", type=float, default=None, metavar="HZ",
+        help="emulator tick rate, 50..2000 (default: 250, or 100 in the automatic one-process "
+        "mode)",
     )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no live progress table")
     p.add_argument("--no-plots", action="store_true", help="write report.json only")
@@ -76,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
         zenoh_base_port=args.zenoh_base_port,
         progress="off" if args.no_progress else ("live" if sys.stdout.isatty() else "lines"),
         vehicles_in_one_process=args.vehicles_in_one_process,
+        vehicle_tick_hz=args.vehicle_tick_hz,
         plots=not args.no_plots,
     )
     result = fly(opts, echo=lambda s: print(s, flush=True))
