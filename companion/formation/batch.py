@@ -27,10 +27,11 @@ from typing import Literal
 import numpy as np
 
 from .law import all_control_parts, clip_norm, saturate_parts
+from .safety import DEFAULT_SAFETY, SafetyParams, safe_commands
 from .spec import FormationSpec, Gains
 from .volume import cross
 
-Saturation = Literal["priority", "clip"]
+Saturation = Literal["priority", "clip", "safety"]
 
 
 @dataclass(frozen=True)
@@ -125,13 +126,17 @@ def simulate(
     record_every: int = 10,
     max_refine: int = 16,
     progress: Callable[[int, int], None] | None = None,
+    safety: SafetyParams = DEFAULT_SAFETY,
 ) -> BatchResult:
     """Simulate R runs of the closed loop q' = p, p' = u(q, p) at once (ENU m, s).
 
     ``q0_m``: (R, N, 3) or (N, 3) initial positions; ``p0_mps`` initial velocities (default 0).
     ``max_accel_mps2``: None = no limit; otherwise each agent's u is limited to that norm by
     ``saturation`` = "priority" (:func:`companion.formation.law.saturate`, repulsion first) or
-    "clip" (plain norm clipping of the total, which can cancel the repulsion). Volume terms
+    "clip" (plain norm clipping of the total, which can cancel the repulsion) or "safety"
+    (priority saturation, then the braking-distance filter of
+    :mod:`companion.formation.safety` with ``safety`` parameters, every agent using the exact
+    states of all others; needs ``max_accel_mps2``). Volume terms
     off: pass ``Gains(k_v=0)``. ``record_run``: index of a run whose trajectory is kept,
     every ``record_every`` steps. ``progress(step, steps)`` is called about 100 times.
     ``gains.barrier_epsilon_m`` below dt * 5 sqrt(2 max(k_a, k_r)) / 2^max_refine (1.1e-6 m
@@ -145,8 +150,11 @@ def simulate(
     if N != spec.n:
         raise ValueError(f"q0 has {N} agents, spec has {spec.n}")
     p = np.zeros_like(q) if p0_mps is None else np.broadcast_to(p0_mps, q.shape).astype(float)
-    if saturation not in ("priority", "clip"):
-        raise ValueError(f"saturation {saturation!r}: use 'priority' or 'clip'")
+    if saturation not in ("priority", "clip", "safety"):
+        raise ValueError(f"saturation {saturation!r}: use 'priority', 'clip' or 'safety'")
+    if saturation == "safety" and max_accel_mps2 is None:
+        raise ValueError("saturation 'safety' needs max_accel_mps2 (a_brake is a fraction of it)")
+    c_matrix = spec.collision_distance_m
     pi, pj, pc, e_pair = _pair_tables(spec)
     # The finest substep dt / 2^max_refine can only resolve the barrier down to this margin;
     # a smaller barrier_epsilon_m would make explicit RK4 unstable there, so it is raised.
@@ -163,6 +171,9 @@ def simulate(
             return rep + oth
         if saturation == "priority":
             return saturate_parts(rep, oth, max_accel_mps2)
+        if saturation == "safety":
+            u = saturate_parts(rep, oth, max_accel_mps2)
+            return safe_commands(qq, pp, u, c_matrix, max_accel_mps2, safety)
         return clip_norm(rep + oth, max_accel_mps2)
 
     def margins(qq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
