@@ -11,7 +11,9 @@ overrun of more than one period the schedule restarts from now instead of bursti
 5. the command: FORMATION/HOLD: ``agent_control`` -> ``saturate`` (repulsion first) -> + motion
    reference (added to the damping term, before saturation); GOTO_START/READY: a speed-limited
    PD to the start point with the law's repulsive terms kept first; failsafe hold / emergency
-   from the supervisor; -> ``set_acceleration_enu``;
+   from the supervisor; then, on every path, the braking-distance safety filter
+   (:func:`companion.formation.safety.safe_command`, with the neighbours' positions and
+   velocities from their state messages, fresh or stale) -> ``set_acceleration_enu``;
 6. the flight log line (state every step in flying phases, 10 Hz otherwise).
 
 Slow one-shot actions (connect, arm, take-off, offboard start, land, hold) run as separate
@@ -33,6 +35,7 @@ import numpy as np
 
 from companion import guidance
 from companion.flightlog import FlightLog
+from companion.formation.safety import DEFAULT_SAFETY, SafetyParams, safe_command
 from companion.phases import (
     Action,
     Control,
@@ -105,6 +108,10 @@ class Agent:
         self.takeoff_rel_m = max(0.5, climb_to - self.spawn[2])
         self.motion = np.array(mission.motion.velocity_mps, dtype=float)
         self.c_row = np.asarray(self.spec.collision_distance_m)[self.index]
+        # safety filter margin: above the emergency margin, so the filter acts first
+        self.safety = SafetyParams(
+            margin_m=max(DEFAULT_SAFETY.margin_m, 2.0 * float(self.lim.collision_margin_m))
+        )
         big_r = np.asarray(self.spec.repulsion_range_m, dtype=float)[self.index]
         # obstacle range for a lost agent: its repulsion range, or the pair's desired distance
         d_row = np.asarray(self.spec.desired_distance_m, dtype=float)[self.index]
@@ -325,6 +332,7 @@ class Agent:
         converged: dict[int, bool] = {}
         nbr_age_ms: dict[int, float | None] = {}
         known_rel = np.full((self.spec.n, 3), np.nan)
+        known_vel = np.full((self.spec.n, 3), np.nan)
         for pid in self.peers:
             v = views.get(pid)
             st = v.state if v is not None else None
@@ -338,6 +346,7 @@ class Agent:
                 nbr_age_ms[pid] = v.age_ns * 1e-6 if v.age_ns is not None else None
                 if pos is not None and status in ("fresh", "stale"):
                     known_rel[self.spec.index(pid)] = st.pos_enu_m - pos
+                    known_vel[self.spec.index(pid)] = st.vel_enu_mps
             else:
                 nbr_age_ms[pid] = None
 
@@ -455,6 +464,10 @@ class Agent:
                 self._offboard_ok = False
         elif flying and self._offboard_ok and terms is not None and pos is not None:
             u = self._command(step.control, sv, terms, rel, pos, vel, closest)
+            u = safe_command(
+                u, self.index, known_rel, vel, known_vel, self.c_row,
+                float(self.lim.max_accel_mps2), self.safety,
+            )
             try:
                 await link.set_acceleration_enu(u)
                 self.setpoints_sent += 1
