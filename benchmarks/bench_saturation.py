@@ -11,13 +11,15 @@ default gains. Two integrations:
 2. a 50 Hz zero-order hold (each agent's command held for 20 ms, as the companion sends it),
    same modes; the safety mode there uses the single-agent ``safe_command`` per agent.
 Prints, per start and mode: min over the run of r_ij - c_ij (m), converged (1 % / 2 %),
-settle time (s), final volume sign, max |u| (m/s^2), and the safety filter's parameters.
+settle time (s), final volume sign, max |u| (m/s^2), and the safety filter's parameters;
+3. the cost of one ``safe_command`` call (K4 agent, 3 neighbours) when inactive and active.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -106,6 +108,24 @@ def main() -> int:
             z = zoh_run(spec, q, mode, a.max_accel, a.duration)
             print(f"{name:6s} {mode:9s} {z['min_margin_m']:12.4f} {z['converged']!s:>9s} "
                   f"{z['alpha']:10.4f} {z['umax']:7.2f}", flush=True)
+    print("\n3. safe_command cost per call (one K4 agent, 3 neighbours)")
+    c = spec.collision_distance_m
+    rng = np.random.default_rng(0)
+    far = TETRA + rng.normal(0, 0.05, TETRA.shape)
+    near = STARTS["B-"].copy()
+    near[1] = near[0] + np.array([1.3, 0.0, 0.0])
+    for label, q, vel in (("inactive (target shape, at rest)", far, np.zeros((4, 3))),
+                          ("active (pair 0.3 m off contact, closing 3 m/s)", near,
+                           np.array([[1.5, 0, 0], [-1.5, 0, 0], [0, 0, 0], [0, 0, 0]]))):
+        u = np.array([a.max_accel, 0.0, 0.0])
+        times = []
+        for _ in range(2000):
+            t0 = time.perf_counter()
+            safe_command(u, 0, q - q[0], vel[0], vel, c[0], a.max_accel)
+            times.append(time.perf_counter() - t0)
+        us = np.array(times) * 1e6
+        p50, p99 = np.percentile(us, [50, 99])
+        print(f"{label:48s} p50 {p50:6.1f} us  p99 {p99:6.1f} us")
     return 0
 
 

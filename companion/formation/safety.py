@@ -38,6 +38,7 @@ closing speed from the agent's own motion only.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -185,6 +186,9 @@ def safe_command(
     (m/s) as last received, NaN = unknown (taken as 0); ``collision_distance_m`` (N,) c_ij.
     Returns (3,) with |result| <= max_accel_mps2; equal to ``u`` when no constraint binds.
     """
+    if _inactive(u_mps2, i, rel_pos_m, own_vel_mps, nbr_vel_mps, collision_distance_m,
+                 max_accel_mps2, params):
+        return np.array(u_mps2, dtype=float)
     rel = np.array(rel_pos_m, dtype=float)
     n_ag = len(rel)
     rel[i] = np.nan
@@ -195,6 +199,44 @@ def safe_command(
         rel, vj - vi, np.asarray(collision_distance_m, float), max_accel_mps2, params, sign
     )
     return filter_command(u_mps2, n, b, max_accel_mps2, params)
+
+
+def _fin(x: float) -> float:
+    return x if math.isfinite(x) else 0.0
+
+
+def _inactive(u, i, rel_pos_m, own_vel_mps, nbr_vel_mps, c_row, amax, params) -> bool:
+    """Scalar fast path of :func:`safe_command`: True if ``u`` is finite, within the limit and
+    satisfies every pair's constraint (the same test as :func:`filter_command`)."""
+    ux, uy, uz = (float(v) for v in u)
+    amax = float(amax)
+    if not (math.isfinite(ux) and math.isfinite(uy) and math.isfinite(uz)):
+        return False
+    if ux * ux + uy * uy + uz * uz > amax * amax:
+        return False
+    a_b = params.brake_fraction * amax
+    vi = [_fin(float(v)) for v in own_vel_mps]
+    for j, (x, vj, c) in enumerate(zip(np.asarray(rel_pos_m, float).tolist(),
+                                       np.asarray(nbr_vel_mps, float).tolist(),
+                                       np.asarray(c_row, float).tolist(), strict=True)):
+        if j == i or not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])):
+            continue
+        if not math.isfinite(c):
+            continue
+        r = math.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+        if r <= _TINY:
+            return False  # coincident: let the vectorised path decide
+        n = (x[0] / r, x[1] / r, x[2] / r)
+        w = [_fin(vj[k]) - vi[k] for k in range(3)]
+        v = -(n[0] * w[0] + n[1] * w[1] + n[2] * w[2])
+        if not v > 0.0:
+            continue
+        h = r - c - params.margin_m - v * v / (2.0 * a_b)
+        big_b = a_b * (params.gamma_per_s * h / v - 1.0)
+        b = max(min(big_b, 0.5 * big_b), -amax)
+        if n[0] * ux + n[1] * uy + n[2] * uz - b > 1e-12:
+            return False
+    return True
 
 
 def safe_commands(
