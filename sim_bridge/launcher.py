@@ -50,7 +50,7 @@ VEHICLE_READY_TIMEOUT_S = 30.0  # emulators print "... ready" once bound
 COMPANION_STAGGER_S = 0.25  # delay between companion starts
 ONE_PROCESS_FROM_N = 8  # auto vehicle mode: one `sim-bridge swarm` process from this many agents
 SWARM_TICK_HZ = 100.0  # auto emulator tick in that mode (the 50 Hz streams still fit: 2 ticks)
-SWARM_NICE = -5  # best-effort scheduling boost of the swarm process (needs CAP_SYS_NICE)
+SWARM_NICE = -10  # best-effort scheduling boost of the swarm process (needs CAP_SYS_NICE)
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
