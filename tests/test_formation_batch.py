@@ -98,7 +98,9 @@ def test_acceleration_limit_on_flip_starts(saturation):
     (priority saturation outputs the repulsion alone there, clipped to the limit). So keeping
     repulsion first is necessary but NOT sufficient under an acceleration limit: any
     saturation voids the clearance guarantee E14. The reconstruction saw the same contact on
-    quadcopters with clipping. Unlimited, the double integrator stays clear from both.
+    quadcopters with clipping. Unlimited, the double integrator stays clear from both. The
+    braking-distance safety filter (saturation="safety", tests/test_formation_safety.py) is
+    what keeps these starts clear under the limit; the companion uses it.
     """
     spec = tetra(1.0)
     q0 = np.stack([M_MINUS, B_MINUS, M_PLUS, B_PLUS])
