@@ -6,8 +6,10 @@ starts = the target shape lifted 3 m plus a 0.15 m random perturbation), runs
 ``sim-bridge fly`` on it, samples the CPU time of every process the run started (from
 ``/proc/<pid>/stat``, PIDs from the run's ``pids.json``) and reads ``report.json``.
 
-"Real time" means: the run succeeded, every agent's control loop held >= 95 % of the nominal rate
-and every agent's neighbour-age p99 stayed under 100 ms.
+"Real time" means: every agent flew the formation phase (converged, or its whole duration) with
+no failsafe (link_lost, neighbour_lost, offboard_lost, stale setpoint), every agent's control loop
+held >= 95 % of the nominal rate and every agent's neighbour-age p99 stayed under 100 ms.
+``success`` (the mission's own verdict: converged, landed) is reported next to it.
 
 Run:  python benchmarks/bench_sitl_scale.py --agents 4 8 12 16 [--vehicle-mode auto|one|per-agent]
       [--rate-hz 50] [--vehicle-tick-hz HZ]
@@ -172,8 +174,18 @@ def run_one(n: int, args: argparse.Namespace, work: Path) -> dict:
             role: round(100.0 * float(np.mean(v)) / flight, 1) for role, v in by_role.items()
         },
     }
+    faults = sorted({
+        e for a in per for e in (a.get("events") or {})
+        if e in ("link_lost", "neighbour_lost", "offboard_lost", "stale_setpoint")
+    })  # fmt: skip
+    res["fault_events"] = faults
+    # Real time = the loops held their rate, the neighbour samples stayed fresh and no failsafe
+    # fired; a formation that flew its whole duration without converging (a benchmark lattice
+    # with a wrong equilibrium: a formation-design matter, not a CPU one) still counts.
+    flew = rep["success"] or "not converged" in str(rep["reason"])
     res["real_time"] = bool(
-        rep["success"]
+        flew
+        and not faults
         and res["rate_fraction"] is not None
         and res["rate_fraction"] >= 0.95
         and res["max_nbr_age_p99_ms"] is not None

@@ -190,6 +190,22 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child before e
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)
 
 
+def boost_priority(pid: int, nice: int) -> None:
+    """Best effort (needs CAP_SYS_NICE): run ``pid`` at ``nice``, and its autogroup too.
+
+    Why: one swarm loop carries every vehicle; under CPU contention a fair share of the CPU is
+    too little for it, and a stalled swarm freezes every vehicle's telemetry at once (the
+    companions' link-loss failsafe then fires everywhere). The emulator stands for the physical
+    world, so it goes first. With ``kernel.sched_autogroup_enabled`` (the default on desktop
+    and many server kernels) each child runs in its own session, hence its own autogroup, and
+    the CPU is shared fairly between autogroups whatever the process nice value: the
+    autogroup's own nice (``/proc/PID/autogroup``) is what counts there."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.setpriority(os.PRIO_PROCESS, pid, nice)
+    with contextlib.suppress(OSError):
+        Path(f"/proc/{pid}/autogroup").write_text(f"{nice}\n")
+
+
 def swarm_available() -> bool:
     """Whether the emulator has the one-process-for-all-vehicles mode (`sim-bridge swarm`)."""
     import importlib.util
@@ -403,11 +419,7 @@ class Launcher:
             if self.opts.vehicle_tick_hz is not None:
                 cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
             child = self._start("swarm", None, cmd, "vehicles.log", "vehicles.log")
-            # One loop carries every vehicle: under CPU contention a fair share of the CPU is
-            # too little for it, and a stalled swarm freezes every vehicle's telemetry at once.
-            # The emulator stands for the physical world, so it goes first where allowed.
-            with contextlib.suppress(OSError, AttributeError):
-                os.setpriority(os.PRIO_PROCESS, child.pid, SWARM_NICE)
+            boost_priority(child.pid, SWARM_NICE)
             return
         for i, (agent, (lat, lon, alt)) in enumerate(zip(self.ids, homes, strict=True)):
             cmd = [
