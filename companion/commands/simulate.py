@@ -12,6 +12,18 @@ Initial conditions (ENU m, zero velocity):
 * ``--mirror``: the mirror image of the target shape (every distance right, every volume sign
   wrong), centred on the starts' centroid, plus a seeded Gaussian 1 cm perturbation per
   coordinate (an exactly symmetric mirror sits on a saddle, RECONSTRUCTION S2).
+
+Exact re-check (default on, ``--no-recheck`` to skip): the batch's barrier force is capped
+below r = c + barrier_epsilon (pitfall 7.1), so near contact it is not the paper's law and a
+touch it reports can be an artefact. Every run whose batch min margin is <= the barrier epsilon
+used (or ``--recheck-below``) is re-simulated by :mod:`companion.formation.recheck` (the exact,
+uncapped law; scipy ``solve_ivp`` LSODA, rtol 1e-10, pair-minimum events). Report fields:
+``collisions_fixed_step`` (runs the batch saw at r <= c_ij), ``collisions`` (runs in which any
+pair came within its collision distance under the EXACT law: the re-check's touches; equal to
+``collisions_fixed_step`` with ``--no-recheck``), ``rechecked_runs``, ``below_resolution_runs``
+(gap below what the integrator resolves; E14 certifies them), ``min_margin_exact_m``,
+``min_e14_bound_m`` / ``min_e14_log10_bound`` (E14 certified clearance, smallest over the
+re-checked runs) and ``recheck`` (one entry per re-checked run).
 """
 
 from __future__ import annotations
@@ -62,6 +74,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK,
                    help=f"runs simulated at once (default {DEFAULT_CHUNK})")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
+    p.add_argument("--no-recheck", action="store_true",
+                   help="skip the exact-law re-check of near-contact runs (faster; then "
+                   "'collisions' counts the fixed-step batch's touches)")
+    p.add_argument("--recheck-below", type=float, default=None, metavar="M",
+                   help="re-check runs whose batch min margin r - c is <= M metres (default: "
+                   "the barrier epsilon used, below which the batch's force is capped)")
     p.set_defaults(func=handle)
 
 
@@ -74,6 +92,9 @@ def _check_args(args: argparse.Namespace) -> None:
         raise UserError(f"--dt: {args.dt:g} s is out of range; use 0.0001 <= dt <= 0.1")
     if args.chunk < 1:
         raise UserError(f"--chunk: {args.chunk} is not a run count; use --chunk 1 or more")
+    if args.recheck_below is not None and not (0.0 <= args.recheck_below <= 100.0):
+        raise UserError(f"--recheck-below: {args.recheck_below:g} m is out of range; "
+                        "use 0 .. 100")
     if args.half_width is not None and not (0.5 <= args.half_width <= 1000.0):
         raise UserError(f"--half-width: {args.half_width:g} m is out of range; use 0.5 .. 1000")
 
@@ -199,6 +220,7 @@ def handle(args: argparse.Namespace) -> int:
         "failed_runs": [int(i) for i in failed[:100]],
         "wall_time_s": round(wall, 3),
     }
+    report.update(_recheck(args, spec, gains, q0, res, kw, duration))
     plots: list[Path] = []
     if runs == 1 and not args.no_plots and res.trajectory is not None:
         from companion.plots import plot_run
@@ -209,6 +231,49 @@ def handle(args: argparse.Namespace) -> int:
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     print_summary(console, report, out)
     return 0
+
+
+def _recheck(args: argparse.Namespace, spec, gains, q0: np.ndarray, res, kw: dict,
+             duration: float) -> dict:
+    """Exact-law re-check of the runs near contact (report fields, see the module docstring)."""
+    fixed = int(res.collision.sum())
+    if args.no_recheck or kw["max_accel_mps2"] is not None:
+        why = "--no-recheck" if args.no_recheck else "saturated law (--saturate)"
+        return {"collisions_fixed_step": fixed, "collisions": fixed, "recheck": None,
+                "recheck_skipped": why, "rechecked_runs": 0}
+    from companion.formation import recheck
+
+    thr = args.recheck_below if args.recheck_below is not None else res.barrier_epsilon_used_m
+    idx = recheck.runs_to_recheck(res.min_margin_m, thr)
+    t0 = time.perf_counter()
+    out = recheck.recheck_runs(spec, gains, q0, idx, duration_s=duration,
+                               distance_tol=kw["distance_tol"], volume_tol=kw["volume_tol"])
+    wall = time.perf_counter() - t0
+    rest = np.ones(len(res.min_margin_m), bool)
+    rest[idx] = False
+    margins = [r.min_margin_m for r in out if np.isfinite(r.min_margin_m)]
+    margins += [float(res.min_margin_m[rest].min())] if rest.any() else []
+    return {
+        "collisions_fixed_step": fixed,
+        "collisions": int(sum(r.touches for r in out)),
+        "rechecked_runs": len(out),
+        "recheck_threshold_m": float(thr),
+        "below_resolution_runs": int(sum(r.status == "below_resolution" for r in out)),
+        "incomplete_rechecks": int(sum(r.status == "incomplete" for r in out)),
+        "rechecked_converged": int(sum(r.converged for r in out)),
+        "rechecked_wrong_orientation": int(sum(r.wrong_orientation for r in out)),
+        "min_margin_exact_m": min(margins) if margins else None,
+        "min_e14_bound_m": min(r.e14.bound_m for r in out) if out else None,
+        "min_e14_log10_bound": _finite_or_none(min(r.e14.log10_bound for r in out))
+        if out else None,
+        "recheck_method": "scipy solve_ivp LSODA rtol 1e-10 atol 1e-13, exact uncapped law",
+        "recheck_wall_time_s": round(wall, 3),
+        "recheck": [r.as_dict() for r in out],
+    }
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
 
 
 def print_summary(console: Console, report: dict, out: Path) -> None:
@@ -223,14 +288,24 @@ def print_summary(console: Console, report: dict, out: Path) -> None:
     runs = report["runs"]
     t.add_row("converged", f"{report['converged']}/{runs}")
     t.add_row("wrong orientation (mirror)", f"{report['wrong_orientation']}/{runs}")
-    t.add_row("collisions (r <= c_ij)", f"{report['collisions']}/{runs}")
+    t.add_row("collisions, exact law (r <= c_ij)", f"{report['collisions']}/{runs}")
+    t.add_row("touches in the fixed-step batch", f"{report['collisions_fixed_step']}/{runs}")
+    if report.get("recheck") is not None:
+        t.add_row("re-checked runs (exact law) / below resolution",
+                  f"{report['rechecked_runs']} / {report['below_resolution_runs']}")
+        t.add_row("min margin, exact law m", f(report["min_margin_exact_m"], "{:.3g}"))
+        t.add_row("min E14 bound m (log10)",
+                  f"{f(report['min_e14_bound_m'], '{:.3g}')} "
+                  f"({f(report['min_e14_log10_bound'], '{:.1f}')})")
     t.add_row("median convergence time s", f(report["median_convergence_time_s"], "{:.2f}"))
     t.add_row("max convergence time s", f(report.get("max_convergence_time_s"), "{:.2f}"))
     t.add_row("max final distance error m", f(report["max_final_distance_error_m"], "{:.2e}"))
     t.add_row("max final volume error m^3", f(report["max_final_volume_error_m3"], "{:.2e}"))
-    t.add_row("min margin r - c m", f(report["min_margin_m"], "{:.4f}"))
+    t.add_row("min margin r - c m (fixed-step batch)", f(report["min_margin_m"], "{:.4f}"))
     t.add_row("simulated s per run / dt s", f"{report['duration_s']:g} / {report['dt_s']:g}")
-    t.add_row("wall time s", f"{report['wall_time_s']:.2f}")
+    t.add_row("wall time s (batch)", f"{report['wall_time_s']:.2f}")
+    if report.get("recheck_wall_time_s") is not None:
+        t.add_row("wall time s (re-check)", f"{report['recheck_wall_time_s']:.2f}")
     console.print(t)
     console.print(f"report: {out / 'report.json'}")
     for p in report.get("plots", []):

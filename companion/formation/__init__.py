@@ -13,12 +13,19 @@ from .law import (
     saturate_parts,
     volume_slope,
 )
+from .recheck import E14Bound, RecheckResult, e14_bound, recheck_run, recheck_runs, runs_to_recheck
 from .spec import VOLUME_POTENTIALS, FormationSpec, Gains, SpecError
 from .validation import ValidationReport, realise, validate
 from .volume import regular_tetrahedron_volume, signed_volume, volume_gradients
 
 __all__ = [
     "BatchResult",
+    "E14Bound",
+    "RecheckResult",
+    "e14_bound",
+    "recheck_run",
+    "recheck_runs",
+    "runs_to_recheck",
     "Trajectory",
     "mirror_start",
     "random_starts",

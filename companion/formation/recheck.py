@@ -105,7 +105,8 @@ class RecheckResult:
             "min_margin_time_s": self.min_margin_time_s,
             "min_margin_pair": list(self.min_margin_pair),
             "e14_bound_m": self.e14.bound_m,
-            "e14_log10_bound": self.e14.log10_bound,
+            "e14_log10_bound": (self.e14.log10_bound
+                                if math.isfinite(self.e14.log10_bound) else None),
             "v0": self.e14.v0,
             "t_end_s": self.t_end_s,
             "touch_time_s": self.touch_time_s,
@@ -141,7 +142,7 @@ class _ExactLaw:
         self.pc = C[self.pi, self.pj]
         edge = spec.is_edge[self.pi, self.pj]
         nn = (~edge) & (R[self.pi, self.pj] > C[self.pi, self.pj]) & (gains.k_r != 0.0)
-        self.protected = edge | nn
+        self.protected = (edge & (gains.k_a > 0.0)) | nn
         # per pair: gain k, target (d or R), attractive part allowed (edges only)
         self.k = np.where(edge, gains.k_a, np.where(nn, gains.k_r, 0.0))
         self.d = np.where(edge, spec.desired_distance_m[self.pi, self.pj],
@@ -196,7 +197,8 @@ class _ExactLaw:
         n3 = 3 * self.n
         q = y[:n3].reshape(self.n, 3)
         p = y[n3:].reshape(self.n, 3)
-        return np.concatenate([y[n3:], self.accel(q, p).reshape(-1)])
+        with np.errstate(over="ignore", invalid="ignore"):  # rejected trial points only
+            return np.concatenate([y[n3:], self.accel(q, p).reshape(-1)])
 
 
 def e14_bound(spec: FormationSpec, gains: Gains, q0_m: np.ndarray,
@@ -225,21 +227,38 @@ def recheck_run(
     p0_mps: np.ndarray | None = None,
     duration_s: float = 60.0,
     run: int = 0,
-    method: str = "LSODA",
+    methods: tuple[str, ...] = ("LSODA", "Radau"),
     rtol: float = 1e-10,
     atol: float = 1e-13,
     resolution_m: float = 1e-9,
     distance_tol: float = 0.01,
     volume_tol: float = 0.02,
-    max_evaluations: int = 2_000_000,
+    max_evaluations: int = 30_000,
 ) -> RecheckResult:
     """Re-simulate one run of the exact (uncapped) law with ``solve_ivp`` (ENU m, s).
 
-    ``q0_m``/``p0_mps``: (N, 3) start. ``method``: "LSODA" (default) or "Radau"/"BDF".
+    ``q0_m``/``p0_mps``: (N, 3) start. ``methods``: tried in order ("LSODA", then "Radau");
+    the next one is tried when a method runs out of its ``max_evaluations`` budget (LSODA can
+    spin without progress at an unresolvable gap, where Radau reports a stall).
     ``resolution_m``: a min margin at or below this counts as "below_resolution" (the
     tolerances cannot certify it; E14 does). Final shape: edges within ``distance_tol`` of
     d_ij, volumes within ``volume_tol`` of |alpha*| with the right sign, at the end time.
     """
+    res = None
+    for m in methods:
+        res = _recheck_once(spec, gains, q0_m, p0_mps, duration_s, run, m, rtol, atol,
+                            resolution_m, distance_tol, volume_tol, max_evaluations)
+        if res.status != "incomplete":
+            return res
+    assert res is not None
+    return res
+
+
+def _recheck_once(
+    spec: FormationSpec, gains: Gains, q0_m: np.ndarray, p0_mps: np.ndarray | None,
+    duration_s: float, run: int, method: str, rtol: float, atol: float, resolution_m: float,
+    distance_tol: float, volume_tol: float, max_evaluations: int,
+) -> RecheckResult:
     law = _ExactLaw(spec, gains)
     law.budget = int(max_evaluations)
     q0 = np.asarray(q0_m, float)
@@ -278,7 +297,7 @@ def recheck_run(
             min_margin_pair=(-1, -1), e14=bound, t_end_s=math.nan, touch_time_s=None,
             converged=False, wrong_orientation=False, final_max_distance_error_m=math.nan,
             final_max_volume_error_m3=math.nan, steps=0, evaluations=law.evaluations,
-            message=f"stopped after {max_evaluations} right-hand-side evaluations",
+            message=f"{method}: stopped after {max_evaluations} right-hand-side evaluations",
         )
     # candidate states: every accepted step and every located pair minimum
     ts = [sol.t]
@@ -302,18 +321,20 @@ def recheck_run(
     touch_t = None
     if P and len(sol.t_events[-1]):
         touch_t = float(sol.t_events[-1][0])
+    msg0 = f"{method} rtol {rtol:g} atol {atol:g}: "
     if touch_t is not None or mmin <= 0.0:
         status = "touch"
-        msg = f"pair {pair} reached r <= c at t = {touch_t if touch_t is not None else tmin:.6g} s"
+        t_hit = touch_t if touch_t is not None else tmin
+        msg = msg0 + f"pair {pair} reached r <= c at t = {t_hit:.6g} s"
     elif sol.status == -1:
         status = "below_resolution"
-        msg = f"integrator stalled at t = {sol.t[-1]:.6g} s: {sol.message}"
+        msg = msg0 + f"integrator stalled at t = {sol.t[-1]:.6g} s: {sol.message}"
     elif mmin <= resolution_m:
         status = "below_resolution"
-        msg = f"min margin {mmin:.3g} m <= resolution {resolution_m:g} m"
+        msg = msg0 + f"min margin {mmin:.3g} m <= resolution {resolution_m:g} m"
     else:
         status = "clear"
-        msg = "completed"
+        msg = msg0 + "completed"
     qf = sol.y[:n3, -1].reshape(spec.n, 3)
     d = np.asarray(spec.distances_m, float)
     e = spec.edges.reshape(-1, 2)
