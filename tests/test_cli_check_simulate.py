@@ -107,6 +107,10 @@ def test_simulate_small_random_batch(tmp_path: Path) -> None:
     assert r["runs"] == 6 and r["converged"] == 6
     assert r["wrong_orientation"] == 0 and r["collisions"] == 0 and r["min_margin_m"] > 0
     assert not (out / "trajectories.png").exists()  # plots only for one run
+    # exact-law re-check: nothing near contact here, so nothing re-checked, same counts
+    assert r["collisions_fixed_step"] == 0 and r["rechecked_runs"] == len(r["recheck"]) == 0
+    assert r["min_margin_exact_m"] == r["min_margin_m"]
+    assert "collisions, exact law" in proc.stdout
 
 
 def test_simulate_mirror_start_flips_to_the_right_orientation(tmp_path: Path) -> None:
@@ -118,3 +122,37 @@ def test_simulate_mirror_start_flips_to_the_right_orientation(tmp_path: Path) ->
     assert r["mirror"] is True and r["converged"] == 1
     assert r["wrong_orientation"] == 0 and r["collisions"] == 0 and r["min_margin_m"] > 0
     assert r["median_convergence_time_s"] > 5.0  # it had to flip, not start converged
+    assert r["collisions_fixed_step"] == 0 and r["rechecked_runs"] == 0
+
+
+def test_simulate_rechecks_a_fixed_step_touch_with_the_exact_law(tmp_path: Path) -> None:
+    """Start of run 66 of `--runs 1000 --seed 1` as the configured starts: the fixed-step
+    batch (barrier capped at c + 0.01 m) touches, the exact-law re-check does not."""
+    import re
+
+    from companion.formation import random_starts
+    from tests._formation_fixtures import M_PLUS, tetra
+
+    q0 = random_starts(tetra(0.5), 100, seed=1, center_m=M_PLUS.mean(axis=0))[66]
+    text = (REPO_ROOT / PAPER).read_text(encoding="utf-8")
+    starts = iter(q0)
+    text = re.sub(r"(?m)^start = \[.*\]$",
+                  lambda _m: "start = [" + ", ".join(repr(float(v)) for v in next(starts)) + "]",
+                  text)
+    mission = tmp_path / "touch.toml"
+    mission.write_text(text, encoding="utf-8")
+    out = tmp_path / "exact"
+    proc = run_cli("companion", "simulate", str(mission), "--duration", "40", "--no-plots",
+                   "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    r = _report(out)
+    assert r["collisions_fixed_step"] == 1 and r["min_margin_m"] <= 0.0
+    assert r["collisions"] == 0 and r["rechecked_runs"] == 1
+    assert r["recheck"][0]["status"] == "clear" and r["recheck"][0]["converged"]
+    assert r["min_margin_exact_m"] > 0.0 and r["min_margin_exact_m"] >= r["min_e14_bound_m"]
+    out2 = tmp_path / "fast"
+    proc = run_cli("companion", "simulate", str(mission), "--duration", "40", "--no-plots",
+                   "--no-recheck", "--out", str(out2))
+    assert proc.returncode == 0, proc.stderr
+    r2 = _report(out2)
+    assert r2["collisions"] == r2["collisions_fixed_step"] == 1 and r2["recheck"] is None
