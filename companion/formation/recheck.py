@@ -287,8 +287,9 @@ def _recheck_once(
     events = [radial(k) for k in range(P)] + [touch]
     status: RecheckStatus
     try:
-        sol = solve_ivp(law.rhs, (0.0, float(duration_s)), y0, method=method, rtol=rtol,
-                        atol=atol, events=events if P else None)
+        with np.errstate(over="ignore", invalid="ignore"):  # norms of rejected trial steps
+            sol = solve_ivp(law.rhs, (0.0, float(duration_s)), y0, method=method, rtol=rtol,
+                            atol=atol, events=events if P else None)
     except _Budget:
         sol = None
     if sol is None:
