@@ -54,7 +54,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="double-integrator simulation of a mission (many runs, report.json, plots)",
         description="Simulate the paper's double-integrator closed loop for a mission file. "
         "One run starts from the configured starts; N > 1 runs from seeded random starts; "
-        "--mirror from the mirrored target plus a 1 cm perturbation.",
+        "--mirror from the mirrored target plus a 1 cm perturbation. Runs that come within the "
+        "barrier epsilon of contact are re-simulated with the exact (uncapped) law by an "
+        "adaptive stiff integrator: report 'collisions' counts runs where the exact law brings "
+        "a pair to r <= c_ij, 'collisions_fixed_step' those the fixed-step batch saw.",
     )
     p.add_argument("mission", help="mission file (TOML)")
     p.add_argument("--runs", type=int, default=1, help="number of runs (default 1)")
