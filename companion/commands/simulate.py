@@ -291,7 +291,9 @@ def print_summary(console: Console, report: dict, out: Path) -> None:
     runs = report["runs"]
     t.add_row("converged", f"{report['converged']}/{runs}")
     t.add_row("wrong orientation (mirror)", f"{report['wrong_orientation']}/{runs}")
-    t.add_row("collisions, exact law (r <= c_ij)", f"{report['collisions']}/{runs}")
+    label = ("collisions, exact law (r <= c_ij)" if report.get("recheck") is not None
+             else "collisions, fixed step, not re-checked (r <= c_ij)")
+    t.add_row(label, f"{report['collisions']}/{runs}")
     t.add_row("touches in the fixed-step batch", f"{report['collisions_fixed_step']}/{runs}")
     if report.get("recheck") is not None:
         t.add_row("re-checked runs (exact law) / below resolution",
