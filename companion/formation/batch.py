@@ -26,7 +26,8 @@ from typing import Literal
 
 import numpy as np
 
-from .law import all_control_parts, clip_norm, saturate_parts
+from .law import _batch_table, clip_norm, saturate_parts, volume_slope
+from .potentials import barrier_distance, repulsion_force_magnitude
 from .safety import DEFAULT_SAFETY, SafetyParams, safe_commands
 from .spec import FormationSpec, Gains
 from .volume import cross
@@ -111,6 +112,113 @@ def _volumes(spec: FormationSpec, q: np.ndarray) -> np.ndarray:
     return np.einsum("...k,...k->...", qb - qa, cross(qc - qa, qm - qa)) / 6.0
 
 
+def _scatter_table(B: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Incidence B (N, K) as per-slot gathers: slot j holds, for every agent n, its j-th
+    nonzero column (in column order) and value, padded with column 0 and value 0."""
+    cols = [np.flatnonzero(B[n]) for n in range(len(B))]
+    deg = max((len(c) for c in cols), default=0)
+    idx = np.zeros((deg, len(B)), int)
+    val = np.zeros((deg, len(B)))
+    for n, c in enumerate(cols):
+        idx[: len(c), n] = c
+        val[: len(c), n] = B[n, c]
+    return list(idx), [v[:, None] for v in val]
+
+
+def _scatter_sum(table: tuple[list[np.ndarray], list[np.ndarray]], F: np.ndarray) -> np.ndarray:
+    """(3, N, M): row n = sum_k B[n, k] F[:, k] for F (3, K, M), summed in column order (the
+    same floating-point sum as the matmul of :func:`all_control_parts`; entries of B are
+    +-1 or 0, so each product is exact and the padding adds exact zeros)."""
+    idx, val = table
+    out = val[0] * F[:, idx[0]]
+    for k, b in zip(idx[1:], val[1:], strict=True):
+        out += b * F[:, k]
+    return out
+
+
+def _fast_parts(
+    spec: FormationSpec, gains: Gains
+) -> Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """:func:`companion.formation.law.all_control_parts` for (M, N, 3) states, computed in a
+    coordinate-major (3, N, M) layout (contiguous per-run vectors, no stacked small matmuls);
+    the same floating-point operations in the same order, so the same numbers."""
+    from .law import _TINY, SEPARATION_AXIS
+
+    t = _batch_table(spec)
+    eps = gains.barrier_epsilon_m
+    ka, kr, kv, kd = gains.k_a, gains.k_r, gains.k_v, gains.k_d
+    ed, ec = np.asarray(t.ed, float)[:, None], np.asarray(t.ec, float)[:, None]
+    nR, nc = np.asarray(t.nR, float)[:, None], np.asarray(t.nc, float)[:, None]
+    alpha = np.asarray(t.alpha, float)[:, None]
+    bd_e = barrier_distance(ec, eps)
+    dc_e = ed - ec
+    rows_e, rows_n, rows_v = _scatter_table(t.B_e), _scatter_table(t.B_n), _scatter_table(t.B_v)
+    ax = SEPARATION_AXIS[:, None, None]
+    use_e = len(t.ei) > 0
+    use_n = len(t.ni) > 0 and kr != 0.0
+    use_v = len(t.tup) > 0 and kv != 0.0
+    tv = [t.tup[:, v] for v in range(4)] if use_v else []
+    nl = len(t.tup)
+
+    def cr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        out = np.empty_like(a)
+        np.subtract(a[1] * b[2], a[2] * b[1], out=out[0])
+        np.subtract(a[2] * b[0], a[0] * b[2], out=out[1])
+        np.subtract(a[0] * b[1], a[1] * b[0], out=out[2])
+        return out
+
+    def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        # the summation order of numpy's einsum "...k,...k->..." over k = 3 (checked bitwise)
+        return (a[0] * b[0] + a[2] * b[2]) + a[1] * b[1]
+
+    def units_force(X: np.ndarray, r: np.ndarray, mag: np.ndarray) -> np.ndarray:
+        big = r > _TINY
+        if big.all():
+            U = X / r
+        else:
+            U = np.where(big, X / np.where(big, r, 1.0), ax)
+        U *= mag
+        return U
+
+    def parts(q: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        Q = np.ascontiguousarray(np.asarray(q, float).transpose(2, 1, 0))  # (3, N, M)
+        rep = np.zeros(Q.shape)
+        oth = np.ascontiguousarray((-kd * np.asarray(p, float)).transpose(2, 1, 0))
+        if use_e:
+            X = Q[:, t.ej] - Q[:, t.ei]
+            r = np.sqrt(dot(X, X))
+            # edge_force_magnitude(r, ed, ec, eps), inlined with its constants precomputed
+            re = np.maximum(r, bd_e)
+            mag = ka * ((re - ed) / (dc_e * (re - ec)))
+            F = units_force(X, r, mag)
+            neg = mag < 0
+            rep += _scatter_sum(rows_e, np.where(neg, F, 0.0))
+            oth += _scatter_sum(rows_e, np.where(neg, 0.0, F))
+        if use_n:
+            X = Q[:, t.nj] - Q[:, t.ni]
+            r = np.sqrt(dot(X, X))
+            mag = kr * repulsion_force_magnitude(r, nR, nc, eps)
+            rep += _scatter_sum(rows_n, units_force(X, r, mag))
+        if use_v:
+            qa, qb, qc, qm = (Q[:, v] for v in tv)
+            rij, rik, rim = qb - qa, qc - qa, qm - qa
+            # the four gradients (slots i, j, k, m; volume.volume_gradients) in one cross
+            C = cr(
+                np.concatenate((rim - rij, rik, rim, rij), axis=1),
+                np.concatenate((rik - rij, rim, rij, rik), axis=1),
+            )
+            a_now = dot(rij, C[:, nl : 2 * nl]) / 6.0  # C[:, slot j] = r_ik x r_im
+            w = -kv * volume_slope(a_now - alpha, gains)
+            G = np.tile(w, (4, 1)) * (C / 6.0)
+            oth += _scatter_sum(rows_v, G)
+        # back to contiguous (M, N, 3): the callers' einsum sums depend on the memory layout
+        return np.ascontiguousarray(rep.transpose(2, 1, 0)), np.ascontiguousarray(
+            oth.transpose(2, 1, 0)
+        )
+
+    return parts
+
+
 def simulate(
     spec: FormationSpec,
     gains: Gains,
@@ -165,8 +273,10 @@ def simulate(
     d = np.asarray(spec.distances_m)
     a_star = np.asarray(spec.volumes_m3)
 
+    parts = _fast_parts(spec, gains)
+
     def accel(qq: np.ndarray, pp: np.ndarray) -> np.ndarray:
-        rep, oth = all_control_parts(spec, gains, qq, pp)
+        rep, oth = parts(qq, pp)
         if max_accel_mps2 is None:
             return rep + oth
         if saturation == "priority":
