@@ -80,13 +80,13 @@ def edge_lengths(q: np.ndarray, edges: np.ndarray) -> np.ndarray:
 def signed_volumes(q: np.ndarray, tuples: np.ndarray) -> np.ndarray:
     """Signed volumes alpha_ijkm = det[r_ij, r_ik, r_im] / 6 (m^3) of ordered ``tuples`` (L, 4)
     for positions ``q`` (..., N, 3) in a right-handed frame (ENU) -> (..., L)."""
+    from companion.formation.volume import signed_volume  # the one definition of eq. 3
+
     q = np.asarray(q, dtype=float)
     t = np.asarray(tuples, dtype=int).reshape(-1, 4)
-    qi = q[..., t[:, 0], :]
-    m = np.stack(
-        [q[..., t[:, 1], :] - qi, q[..., t[:, 2], :] - qi, q[..., t[:, 3], :] - qi], axis=-1
+    return signed_volume(
+        q[..., t[:, 0], :], q[..., t[:, 1], :], q[..., t[:, 2], :], q[..., t[:, 3], :]
     )
-    return np.linalg.det(m) / 6.0
 
 
 def pair_margins(q: np.ndarray, collision_m: np.ndarray) -> np.ndarray:
