@@ -428,3 +428,61 @@ def potential(spec: FormationSpec, gains: Gains, q: np.ndarray) -> np.ndarray:
         a_now = np.einsum("...k,...k->...", qb - qa, cross(qc - qa, qm - qa)) / 6.0
         P = P + gains.k_v * volume_potential_value(a_now - t.alpha, gains).sum(axis=-1)
     return P
+
+
+# ------------------------------------------------------------ every agent from its own view
+def view_control_parts(
+    spec: FormationSpec, gains: Gains, q_own: np.ndarray, q_seen: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(repulsive, restoring) of every agent from ITS OWN view, each (..., N, 3) ENU m/s^2.
+
+    Agent i uses r_ij = q_seen_j - q_own_i: its own position ``q_own[..., i]`` (e.g. its
+    current estimate) and the others' as it last received them, ``q_seen`` (e.g. delayed
+    estimates). With ``q_seen = q_own`` this equals :func:`all_control_parts` without damping.
+    Row i equals :func:`agent_control` of agent i on those relative positions (no damping):
+    repulsive = edge repulsion + non-neighbour repulsion, restoring = edge attraction +
+    volume. ``q_own``, ``q_seen``: (..., N, 3) m; leading axes broadcast (runs).
+    """
+    t = _batch_table(spec)
+    qo = np.asarray(q_own, float)
+    qs = np.asarray(q_seen, float)
+    eps = gains.barrier_epsilon_m
+    shape = np.broadcast_shapes(qo.shape, qs.shape)
+    n = shape[-2]
+    rep = np.zeros(shape)
+    res = np.zeros(shape)
+
+    def directed(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x = qs[..., b, :] - qo[..., a, :]  # what agent a sees of b
+        return x, np.sqrt(np.einsum("...k,...k->...", x, x))
+
+    if len(t.ei):
+        for a, b, sgn in ((t.ei, t.ej, 1.0), (t.ej, t.ei, -1.0)):
+            x, r = directed(a, b)
+            mag = gains.k_a * edge_force_magnitude(r, t.ed, t.ec, eps)
+            F = mag[..., None] * _units(x, r, np.full(r.shape, sgn))
+            neg = (mag < 0)[..., None]
+            rep += _scatter(_onehot(n, a), np.where(neg, F, 0.0))
+            res += _scatter(_onehot(n, a), np.where(neg, 0.0, F))
+    if len(t.ni) and gains.k_r != 0.0:
+        for a, b, sgn in ((t.ni, t.nj, 1.0), (t.nj, t.ni, -1.0)):
+            x, r = directed(a, b)
+            mag = gains.k_r * repulsion_force_magnitude(r, t.nR, t.nc, eps)
+            rep += _scatter(_onehot(n, a), mag[..., None] * _units(x, r, np.full(r.shape, sgn)))
+    if len(t.tup) and gains.k_v != 0.0:
+        for slot in range(4):
+            me = t.tup[:, slot]
+            X = [qs[..., t.tup[:, v], :] - qo[..., me, :] for v in range(4)]
+            X[slot] = np.zeros_like(X[slot])
+            g = volume_gradients(*X)[slot]
+            a_now = np.einsum("...k,...k->...", X[1] - X[0], cross(X[2] - X[0], X[3] - X[0]))
+            w = -gains.k_v * volume_slope(a_now / 6.0 - t.alpha, gains)
+            res += _scatter(_onehot(n, me), w[..., None] * g)
+    return rep, res
+
+
+def _onehot(n: int, idx: np.ndarray) -> np.ndarray:
+    """(N, K) matrix with a 1 at (idx[k], k): scatters K per-item vectors onto N agents."""
+    B = np.zeros((n, len(idx)))
+    B[idx, np.arange(len(idx))] = 1.0
+    return B

@@ -1,0 +1,236 @@
+"""The flown formation command: the paper's law made to fly on real autopilots (numpy, ENU).
+
+The paper's law (E12, :func:`companion.formation.law.agent_control`) assumes an exact double
+integrator, a perfect state estimate and no acceleration limit. A real vehicle has none of
+these (``shared/reference/REAL_SITL.md`` §3: 0 of 4 real-SITL flights converged with it). The
+flown command, per agent and control step of ``dt`` seconds, is OURS (the paper is silent):
+
+1. **Size-normalised gains** (:func:`normalised_gains`): the law is evaluated as in the
+   paper's own 2 m formation, scaled by s = L / 2 m, where L is the median desired neighbour
+   distance. Evaluating E12 in coordinates q / s and scaling the result by s is the same as
+   gains k_a s^2, k_r s^2, k_v / s^4 (pseudo-Huber delta s^3), k_d unchanged. Every formation
+   then has the paper's time constants; without it the volume term's stiffness grows like L^4
+   and the edges' falls like 1 / L^2 (the 3 m bipyramid limit-cycled, the 8 m tetrahedron
+   diverged).
+2. **Filtered velocity** for the damping term: a first-order filter with time constant
+   ``velocity_filter_s`` of the estimate, predicted with the command sent the step before
+   (a complementary filter: the command supplies the fast part, the estimate the slow part),
+   so EKF velocity noise is not fed straight into the command.
+3. **Integral action** on the formation restoring command g = -grad P (edges, volumes,
+   repulsion) plus the anchor: xi' = k_i (g + a_anchor), added to the command, each component
+   clamped to ``integral_limit_mps2``, frozen while the command is saturated (anti-windup).
+   It removes the standing errors of realisation biases (0.2-0.4 m/s^2 on PX4). For one mode
+   of stiffness K the loop is s^3 + k_d s^2 + K s + k_i K: stable for every K iff k_i < k_d.
+4. **Anchor of the common mode** (``anchor = "centroid"``): the law is translation-invariant,
+   so on a biased vehicle the whole formation drifts (10 m in 60 s on PX4). Every agent adds
+   the same a_anchor = -k_anchor (c - c*), c = the centroid of the agents it sees (its own
+   estimate and the others' last states), c* = the anchor point (default: the centroid of the
+   mission's start points, moving with the mission's motion reference). Equal for every agent
+   that sees the same states, so it moves the formation without distorting it.
+5. **Priority saturation** to ``max_accel``: repulsion first, then the damping, then the
+   restoring, anchor and integral terms (each level scaled to fit what is left), so the
+   command keeps its damping under saturation (no bang-bang limit cycle).
+
+The safety filter (:mod:`companion.formation.safety`) runs after this, on every path.
+
+``law = "paper"`` selects the exact E12 with priority saturation (repulsion first) and no
+filter, integral or anchor: the paper's behaviour, kept selectable.
+
+Every function is vectorised over leading axes (runs, agents): the companion calls it with
+one agent's (3,) arrays, the flight-model simulator with (runs, N, 3) arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from companion.formation.spec import FormationSpec, Gains
+
+#: The paper's formation size: the scale at which the default gains were tuned (d = 2 m).
+REFERENCE_EDGE_M = 2.0
+LAWS = ("flight", "paper")
+ANCHORS = ("centroid", "none")
+
+
+@dataclass(frozen=True)
+class FlightParams:
+    """Constants of the flown command (see the module docstring). Units: s, 1/s, m/s^2."""
+
+    law: str = "flight"
+    k_d: float = 2.0
+    """damping on the agent's own (filtered) velocity, 1/s (the mission's k_d)"""
+    max_accel_mps2: float = 4.0
+    velocity_filter_s: float = 0.5
+    """observer time constant 1 / omega_o (s): velocity filter and bias estimate"""
+    bias_limit_mps2: float = 1.0
+    """bound on each component of the estimated realisation bias (m/s^2)"""
+    lag_s: float = 0.25
+    """modelled lag from command to realised acceleration (autopilot + attitude), s"""
+    drag_per_s: float = 0.0
+    """modelled linear drag of the vehicle response, 1/s"""
+    anchor: str = "centroid"
+    k_anchor: float = 0.2
+    """anchor stiffness, 1/s^2"""
+
+    def __post_init__(self) -> None:
+        if self.law not in LAWS:
+            raise ValueError(f"law {self.law!r}: use one of {', '.join(LAWS)}")
+        if self.anchor not in ANCHORS:
+            raise ValueError(f"anchor {self.anchor!r}: use one of {', '.join(ANCHORS)}")
+
+    @property
+    def flight(self) -> bool:
+        """True for the flown command, False for the paper's exact law."""
+        return self.law == "flight"
+
+
+def formation_scale(spec: FormationSpec) -> float:
+    """s = L / 2 m, L = median desired neighbour distance of ``spec`` (m); 1 for the paper."""
+    d = np.asarray(spec.distances_m, dtype=float)
+    if d.size == 0:
+        return 1.0
+    return float(np.median(d)) / REFERENCE_EDGE_M
+
+
+def normalised_gains(gains: Gains, scale: float) -> Gains:
+    """The gains that evaluate E12 as in a formation ``scale`` times smaller (see item 1).
+
+    k_a s^2, k_r s^2, k_v / s^4, huber_delta s^3; k_d and the barrier epsilon unchanged.
+    """
+    s = float(scale)
+    return replace(
+        gains,
+        k_a=gains.k_a * s**2,
+        k_r=gains.k_r * s**2,
+        k_v=gains.k_v / s**4,
+        huber_delta_m3=gains.huber_delta_m3 * s**3,
+    )
+
+
+@dataclass
+class CommandState:
+    """Memory of the flown command, arrays (..., 3) ENU: observed velocity (m/s), estimated
+    realisation bias (m/s^2), modelled realised acceleration (m/s^2), last command sent
+    (m/s^2); ``started`` (...) False until the first step."""
+
+    v_filt: np.ndarray
+    bias: np.ndarray
+    a_model: np.ndarray
+    last_u: np.ndarray
+    started: np.ndarray
+
+    @classmethod
+    def zeros(cls, shape: tuple[int, ...] = ()) -> CommandState:
+        """A fresh state for arrays of leading shape ``shape`` (() for one agent)."""
+        z = np.zeros((*shape, 3))
+        return cls(z.copy(), z.copy(), z.copy(), z.copy(), np.zeros(shape, dtype=bool))
+
+
+def observe(state: CommandState, v_meas_mps: np.ndarray, dt_s: float, p: FlightParams
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity and realisation-bias observer (ENU), updates ``state``; returns (v, bias).
+
+    Model: v' = a_model - drag v + b, a_model' = (u_sent - a_model) / lag (the command sent
+    the step before), b' = 0. Second-order observer with both poles at -omega_o,
+    omega_o = 1 / ``velocity_filter_s``: v += 2 omega_o e dt, b += omega_o^2 e dt on the
+    innovation e = v_meas - v_pred. b is clamped to +-``bias_limit_mps2``. The first call
+    (``started`` False) takes the measurement as it is; a non-finite measurement keeps the
+    prediction.
+    """
+    v = np.asarray(v_meas_mps, dtype=float)
+    wo = 1.0 / max(p.velocity_filter_s, dt_s)
+    k_lag = dt_s / max(p.lag_s, dt_s)
+    state.a_model = state.a_model + k_lag * (state.last_u - state.a_model)
+    pred = state.v_filt + dt_s * (state.a_model - p.drag_per_s * state.v_filt + state.bias)
+    ok = np.isfinite(v)
+    e = np.where(ok, np.where(ok, v, 0.0) - pred, 0.0)
+    new_v = pred + min(1.0, 2.0 * wo * dt_s) * e
+    new_b = np.clip(state.bias + wo * wo * dt_s * e, -p.bias_limit_mps2, p.bias_limit_mps2)
+    st = state.started[..., None]
+    state.v_filt = np.where(st, new_v, np.where(ok, v, 0.0))
+    state.bias = np.where(st, new_b, 0.0)
+    return state.v_filt, state.bias
+
+
+def saturate_levels(levels: tuple[np.ndarray, ...], max_accel_mps2: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Priority saturation of (..., 3) accelerations to |sum| <= max (ENU m/s^2).
+
+    Level k is scaled by the largest s_k in [0, 1] that keeps |a_0 + ... + s_k a_k| <= max,
+    given the levels before it (the first level alone is clipped to the limit). Returns the
+    sum and the scale of the LAST level (..., ), 1 when nothing was cut.
+    """
+    amax = float(max_accel_mps2)
+    acc = np.zeros(np.shape(levels[0]))
+    s = np.ones(np.shape(levels[0])[:-1])
+    for x in levels:
+        x = np.asarray(x, dtype=float)
+        a2 = np.einsum("...k,...k->...", acc, acc)
+        x2 = np.einsum("...k,...k->...", x, x)
+        ax = np.einsum("...k,...k->...", acc, x)
+        disc = np.maximum(ax**2 - x2 * (a2 - amax**2), 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.where(x2 > 0, (-ax + np.sqrt(disc)) / np.where(x2 > 0, x2, 1.0), 1.0)
+        s = np.clip(np.where(a2 >= amax**2, 0.0, s), 0.0, 1.0)
+        acc = acc + s[..., None] * x
+    n = np.sqrt(np.einsum("...k,...k->...", acc, acc))
+    acc = acc * np.minimum(1.0, amax / np.where(n > 0, n, 1.0))[..., None]
+    return acc, s
+
+
+def anchor_accel(centroid_seen_m: np.ndarray, anchor_m: np.ndarray, k_anchor: float
+                 ) -> np.ndarray:
+    """Common-mode anchor -k_anchor (c - c*) (ENU m/s^2) from the seen centroid c (..., 3)."""
+    return -float(k_anchor) * (np.asarray(centroid_seen_m, float) - np.asarray(anchor_m, float))
+
+
+def flight_command(
+    repulsive: np.ndarray,
+    restoring: np.ndarray,
+    v_meas_mps: np.ndarray,
+    anchor_mps2: np.ndarray | None,
+    state: CommandState,
+    p: FlightParams,
+    dt_s: float,
+    v_ref_mps: np.ndarray | None = None,
+) -> np.ndarray:
+    """The formation acceleration to send (..., 3) ENU m/s^2, before the safety filter.
+
+    ``repulsive``: the law's repulsive parts (edge repulsion + non-neighbour repulsion);
+    ``restoring``: edge attraction + volume terms (both from the law evaluated WITHOUT
+    damping, i.e. with zero velocity, and the normalised gains for ``law = "flight"``);
+    ``v_meas_mps``: the velocity estimate; ``anchor_mps2``: :func:`anchor_accel` or None;
+    ``v_ref_mps``: the mission's motion reference (damping acts on v - v_ref). Updates
+    ``state`` in place.
+    """
+    rep = np.asarray(repulsive, dtype=float)
+    res = np.asarray(restoring, dtype=float)
+    vref = 0.0 if v_ref_mps is None else np.asarray(v_ref_mps, dtype=float)
+    if not p.flight:
+        v = np.nan_to_num(np.asarray(v_meas_mps, dtype=float))
+        u, _ = saturate_levels((rep, res - p.k_d * (v - vref)), p.max_accel_mps2)
+        state.last_u = u
+        state.started = np.ones(state.started.shape, dtype=bool)
+        return u
+    v, bias = observe(state, v_meas_mps, dt_s, p)
+    damping = -p.k_d * (v - vref)
+    drive = res + (0.0 if anchor_mps2 is None else np.asarray(anchor_mps2, dtype=float))
+    u, _ = saturate_levels((rep - bias, damping, drive), p.max_accel_mps2)
+    state.last_u = u
+    state.started = np.ones(state.started.shape, dtype=bool)
+    return u
+
+
+def reset(state: CommandState, mask: np.ndarray | None = None) -> None:
+    """Forget the observer and last command (all, or where ``mask`` (...) is True)."""
+    if mask is None:
+        for a in (state.v_filt, state.bias, state.a_model, state.last_u):
+            a[...] = 0.0
+        state.started[...] = False
+        return
+    m = np.asarray(mask, dtype=bool)
+    for a in (state.v_filt, state.bias, state.a_model, state.last_u):
+        a[m] = 0.0
+    state.started[m] = False
