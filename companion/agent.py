@@ -34,6 +34,8 @@ from typing import Any
 import numpy as np
 
 from companion import guidance
+from companion.control import command as flown
+from companion.control.setup import flight_setup
 from companion.flightlog import FlightLog
 from companion.formation.safety import DEFAULT_SAFETY, SafetyParams, safe_command
 from companion.phases import (
@@ -117,6 +119,13 @@ class Agent:
         d_row = np.asarray(self.spec.desired_distance_m, dtype=float)[self.index]
         self.obstacle_range = np.where(np.isfinite(d_row), d_row, big_r)
         self.zenoh_base_port = zenoh_base_port
+        # the flown command (companion.control): gains, schedule, observer state
+        self.flight = flight_setup(mission)
+        self.cmd_state = flown.CommandState.zeros()
+        self._obs_v: np.ndarray | None = None
+        self._bias = np.zeros(3)
+        self._known_vel = np.full((self.spec.n, 3), np.nan)
+        self._motion_t0: float | None = None
         self.log = FlightLog(log_dir, self.agent_id)
         self._link = link
         self._mesh = mesh
@@ -360,6 +369,16 @@ class Agent:
         for e in link.events() if hasattr(link, "events") else ():
             self._event("link_" + e if not e.startswith("link") else e, e)
 
+        # the flown command's observer: runs while the companion commands the vehicle
+        commanding = self._offboard_ok and not self._stopped_commanding
+        self._obs_v, self._bias = None, np.zeros(3)
+        if pos is not None and commanding and self.flight.params.flight:
+            self._obs_v, self._bias = flown.observer_step(
+                self.cmd_state, pos, vel, min(period_s, 0.2), self.flight.params)
+        elif not commanding:
+            flown.reset(self.cmd_state)
+        self._known_vel = known_vel
+
         # control terms (needed for the supervisor's margin and for the command)
         terms = None
         rel = None
@@ -445,8 +464,9 @@ class Agent:
 
         # publish own state (after the phase update, so peers see the current phase)
         if pos is not None:
+            pub_v = self._obs_v if self._obs_v is not None else vel
             try:
-                mesh.publish(mesh.next_state(pos, vel, self.phase, health))
+                mesh.publish(mesh.next_state(pos, pub_v, self.phase, health))
             except ValueError:
                 pass
 
@@ -464,12 +484,14 @@ class Agent:
                 self._offboard_ok = False
         elif flying and self._offboard_ok and terms is not None and pos is not None:
             u = self._command(step.control, sv, terms, rel, pos, vel, closest)
+            own_v = self._obs_v if self._obs_v is not None else vel
             u = safe_command(
-                u, self.index, known_rel, vel, known_vel, self.c_row,
+                u, self.index, known_rel, own_v, known_vel, self.c_row,
                 float(self.lim.max_accel_mps2), self.safety,
             )
             try:
                 await link.set_acceleration_enu(u)
+                flown.sent(self.cmd_state, u)
                 self.setpoints_sent += 1
             except Exception as e:  # noqa: BLE001 - the supervisor sees the fault next step
                 self._setpoint_errors += 1
@@ -544,13 +566,16 @@ class Agent:
         if sv.override == Override.EMERGENCY:
             away = -rel[closest] if closest is not None else None
             return guidance.emergency_accel(rep, terms.damping, away, amax)
+        v_obs = self._obs_v if self._obs_v is not None else vel
         if sv.override == Override.HOLD and sv.hold_point is not None:
-            pd = guidance.point_pd_accel(sv.hold_point, pos, vel, vmax, amax)
+            pd = guidance.point_pd_accel(sv.hold_point, pos, v_obs, vmax, amax) - self._bias
             return guidance.with_repulsion(rep, pd, amax)
         if control == Control.GOTO_START:
-            pd = guidance.point_pd_accel(self.start, pos, vel, vmax, amax)
+            pd = guidance.point_pd_accel(self.start, pos, v_obs, vmax, amax) - self._bias
             return guidance.with_repulsion(rep, pd, amax)
-        # formation: the paper's law; the motion reference rides on the damping term
+        if self.flight.params.flight:
+            return self._flown_formation(rel, pos, v_obs, sv)
+        # formation, law = "paper": the paper's law; the motion reference rides on the damping
         from companion.formation import saturate
 
         if self._motion_active and np.any(self.motion != 0.0):
@@ -564,6 +589,45 @@ class Agent:
                 nonneighbour_repulsion=terms.nonneighbour_repulsion + (rep - terms.repulsive),
             )
         return np.asarray(saturate(terms, amax), dtype=float)
+
+    def _flown_formation(self, rel: np.ndarray, pos: np.ndarray, v_obs: np.ndarray,
+                         sv: Any) -> np.ndarray:
+        """The flown formation command (companion.control): the law from this agent's view
+        (:func:`view_control_parts`, the function the flight-model simulator calls), the
+        anchor, then :func:`formation_command`. ENU m/s^2, before the safety filter."""
+        from companion.formation.law import view_control_parts
+
+        fs = self.flight
+        q_seen = pos + rel  # NaN rows: not seen (stale or unknown)
+        q_seen[self.index] = pos
+        q_own = np.where(np.isfinite(q_seen), q_seen, 0.0)
+        v_seen = np.where(np.isfinite(self._known_vel), self._known_vel, 0.0)
+        v_seen[self.index] = v_obs
+        rep, res = view_control_parts(self.spec, fs.gains, q_own[None], q_seen[None],
+                                      v_seen[None], v_seen[None])
+        rep_i, res_i = rep[0, self.index], res[0, self.index]
+        if sv.obstacles:  # lost agents' last positions keep repelling
+            ids = list(sv.obstacles)
+            idx = [self.spec.index(i) for i in ids]
+            pts = np.array([sv.obstacles[i] - pos for i in ids])
+            rep_i = rep_i + guidance.obstacle_repulsion(
+                pts, self.c_row[idx], self.obstacle_range[idx], float(fs.gains.k_r),
+                float(fs.gains.barrier_epsilon_m))
+        anchor_pt = fs.anchor_m
+        v_ref = None
+        if self._motion_active and np.any(self.motion != 0.0):
+            now = time.monotonic()
+            if self._motion_t0 is None:
+                self._motion_t0 = now
+            anchor_pt = anchor_pt + self.motion * (now - self._motion_t0)
+            v_ref = self.motion
+        anc = None
+        if fs.params.anchor == "centroid" and np.isfinite(q_seen).all():
+            anc = flown.anchor_accel(q_seen.mean(axis=0), anchor_pt, fs.params.k_anchor)
+        return np.asarray(
+            flown.formation_command(rep_i, res_i, v_obs, self._bias, anc, fs.params, v_ref),
+            dtype=float,
+        )
 
 
 def _agent_control(spec, gains, i, rel, vel):

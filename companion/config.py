@@ -101,6 +101,18 @@ class ControllerSection(_Section):
     huber_delta_m3: float = Field(1.0, gt=0.0, le=1000.0)
     repulsion_range_m: float = Field(0.0, ge=0.0, le=1000.0)
     barrier_epsilon_m: float = Field(0.01, ge=0.0, le=1.0)
+    # the flown command (companion/control/command.py); law = "paper" is the exact E12
+    law: Literal["flight", "paper"] = "flight"
+    normalise: bool = True
+    schedule: bool = True
+    min_damping: float = Field(0.3, gt=0.0, lt=1.0, description="damping ratio the schedule keeps")
+    volume_lead_s: float = Field(0.6, ge=0.0, le=5.0)
+    velocity_filter_s: float = Field(0.5, gt=0.0, le=10.0)
+    position_blend_s: float = Field(0.5, gt=0.0, le=30.0)
+    bias_limit_mps2: float = Field(1.0, ge=0.0, le=10.0)
+    anchor: Literal["centroid", "none"] = "centroid"
+    k_anchor: float = Field(0.2, ge=0.0, le=10.0, description="anchor stiffness, 1/s^2")
+    anchor_point: list[float] | None = _vec3()
 
 
 class LimitsSection(_Section):

@@ -12,7 +12,7 @@ from companion.config import load_mission
 from companion.control.command import (
     CommandState,
     FlightParams,
-    flight_command,
+    formation_command,
     formation_scale,
     normalised_gains,
     observe,
@@ -92,17 +92,18 @@ def test_observer_estimates_a_constant_bias_and_filters_noise() -> None:
     assert np.std(np.array(errs[250:])) < 0.1
 
 
-def test_flight_command_cancels_the_estimated_bias_and_respects_the_limit() -> None:
+def test_formation_command_cancels_the_bias_and_keeps_damping_under_saturation() -> None:
     p = FlightParams(max_accel_mps2=4.0)
-    st = CommandState.zeros((2,))
-    st.started[:] = True
-    st.bias[:] = [0.3, 0.0, 0.0]
-    u = flight_command(np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 3)), None, st, p,
-                       0.02)
-    assert u[0, 0] < -0.2  # the command pushes against the bias
-    big = flight_command(np.zeros((2, 3)), np.full((2, 3), 10.0), np.zeros((2, 3)), None,
-                         st, p, 0.02)
+    z = np.zeros((2, 3))
+    u = formation_command(z, z, z, np.array([[0.3, 0.0, 0.0]] * 2), None, p)
+    np.testing.assert_allclose(u, [[-0.3, 0.0, 0.0]] * 2)  # pushes against the bias
+    fast = np.array([[0.0, 1.5, 0.0]] * 2)  # 1.5 m/s: damping demand 3 m/s^2
+    big = formation_command(z, np.full((2, 3), 10.0), fast, z, None, p)
     assert np.all(np.linalg.norm(big, axis=-1) <= 4.0 + 1e-9)
+    rest = big - np.array([0.0, -3.0, 0.0])  # the damping went through whole ...
+    scale = rest / 10.0  # ... and the drive was scaled to fit what was left
+    np.testing.assert_allclose(scale, scale[:, :1] * np.ones(3), atol=1e-12)
+    assert np.all((0.0 < scale) & (scale < 1.0))
 
 
 def test_stiffness_matrix_has_the_rigid_zeros_and_the_paper_spectrum() -> None:

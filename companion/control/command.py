@@ -66,6 +66,9 @@ class FlightParams:
     """observer time constant 1 / omega_o (s): velocity filter and bias estimate"""
     bias_limit_mps2: float = 1.0
     """bound on each component of the estimated realisation bias (m/s^2)"""
+    position_blend_s: float = 0.6
+    """complementary velocity: below 1 / position_blend_s rad/s the velocity comes from the
+    position estimate's derivative (GPS-anchored), above it from the velocity estimate, s"""
     lag_s: float = 0.25
     """modelled lag from command to realised acceleration (autopilot + attitude), s"""
     drag_per_s: float = 0.0
@@ -119,13 +122,33 @@ class CommandState:
     bias: np.ndarray
     a_model: np.ndarray
     last_u: np.ndarray
+    p_hat: np.ndarray
     started: np.ndarray
 
     @classmethod
     def zeros(cls, shape: tuple[int, ...] = ()) -> CommandState:
         """A fresh state for arrays of leading shape ``shape`` (() for one agent)."""
         z = np.zeros((*shape, 3))
-        return cls(z.copy(), z.copy(), z.copy(), z.copy(), np.zeros(shape, dtype=bool))
+        return cls(z.copy(), z.copy(), z.copy(), z.copy(), z.copy(),
+                   np.zeros(shape, dtype=bool))
+
+
+def blend_velocity(state: CommandState, p_meas_m: np.ndarray, v_meas_mps: np.ndarray,
+                   dt_s: float, p: FlightParams) -> np.ndarray:
+    """Complementary velocity (ENU m/s): v_c = v_meas + (p_meas - p_hat) / T, p_hat' = v_c,
+    T = ``position_blend_s``; i.e. the velocity estimate high-passed plus the position
+    estimate's derivative low-passed at 1 / T. An EKF's velocity error wanders slowly while its
+    GPS-anchored position error stays bounded, so this removes the slow part of the velocity
+    error, the part that moves a formation. Updates ``state.p_hat``."""
+    pm = np.asarray(p_meas_m, dtype=float)
+    v = np.asarray(v_meas_mps, dtype=float)
+    ok = np.isfinite(pm) & np.isfinite(v)
+    st = state.started[..., None]
+    p_hat = np.where(st & ok, state.p_hat, np.where(ok, pm, 0.0))
+    T = max(p.position_blend_s, dt_s)
+    vc = np.where(ok, v + (np.where(ok, pm, 0.0) - p_hat) / T, np.nan)
+    state.p_hat = np.where(ok, p_hat + dt_s * vc, p_hat)
+    return vc
 
 
 def observe(state: CommandState, v_meas_mps: np.ndarray, dt_s: float, p: FlightParams
@@ -186,51 +209,64 @@ def anchor_accel(centroid_seen_m: np.ndarray, anchor_m: np.ndarray, k_anchor: fl
     return -float(k_anchor) * (np.asarray(centroid_seen_m, float) - np.asarray(anchor_m, float))
 
 
-def flight_command(
+def observer_step(state: CommandState, p_meas_m: np.ndarray, v_meas_mps: np.ndarray,
+                  dt_s: float, p: FlightParams) -> tuple[np.ndarray, np.ndarray]:
+    """Run once per control step in flight, whatever the phase: the blended velocity
+    (:func:`blend_velocity`) into the observer (:func:`observe`). Returns (velocity ENU m/s,
+    realisation bias ENU m/s^2). Then call :func:`sent` with what was sent."""
+    v_c = blend_velocity(state, p_meas_m, v_meas_mps, dt_s, p)
+    v, bias = observe(state, v_c, dt_s, p)
+    state.started = np.ones(state.started.shape, dtype=bool)
+    return v, bias
+
+
+def sent(state: CommandState, u_mps2: np.ndarray) -> None:
+    """Record the acceleration actually sent this step (after the safety filter; 0 where
+    nothing was sent): the observer's model input for the next step."""
+    state.last_u = np.nan_to_num(np.asarray(u_mps2, dtype=float))
+
+
+def formation_command(
     repulsive: np.ndarray,
     restoring: np.ndarray,
-    v_meas_mps: np.ndarray,
+    v_mps: np.ndarray,
+    bias_mps2: np.ndarray,
     anchor_mps2: np.ndarray | None,
-    state: CommandState,
     p: FlightParams,
-    dt_s: float,
     v_ref_mps: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The formation acceleration to send (..., 3) ENU m/s^2, before the safety filter.
+    """The formation acceleration (..., 3) ENU m/s^2, before the safety filter.
 
     ``repulsive``: the law's repulsive parts (edge repulsion + non-neighbour repulsion);
-    ``restoring``: edge attraction + volume terms (both from the law evaluated WITHOUT
-    damping, i.e. with zero velocity, and the normalised gains for ``law = "flight"``);
-    ``v_meas_mps``: the velocity estimate; ``anchor_mps2``: :func:`anchor_accel` or None;
-    ``v_ref_mps``: the mission's motion reference (damping acts on v - v_ref). Updates
-    ``state`` in place.
+    ``restoring``: edge attraction + volume terms (both from the law without damping, with
+    the flown gains); ``v_mps``, ``bias_mps2``: from :func:`observer_step` (for
+    ``law = "paper"``: the raw velocity estimate and zero); ``anchor_mps2``:
+    :func:`anchor_accel` or None; ``v_ref_mps``: the mission's motion reference (the damping
+    acts on v - v_ref). ``law = "flight"``: priority levels (repulsion - bias, damping,
+    restoring + anchor); ``law = "paper"``: (repulsion, restoring + damping), as
+    :func:`companion.formation.law.saturate`.
     """
     rep = np.asarray(repulsive, dtype=float)
     res = np.asarray(restoring, dtype=float)
     vref = 0.0 if v_ref_mps is None else np.asarray(v_ref_mps, dtype=float)
+    damping = -p.k_d * (np.nan_to_num(np.asarray(v_mps, dtype=float)) - vref)
     if not p.flight:
-        v = np.nan_to_num(np.asarray(v_meas_mps, dtype=float))
-        u, _ = saturate_levels((rep, res - p.k_d * (v - vref)), p.max_accel_mps2)
-        state.last_u = u
-        state.started = np.ones(state.started.shape, dtype=bool)
+        u, _ = saturate_levels((rep, res + damping), p.max_accel_mps2)
         return u
-    v, bias = observe(state, v_meas_mps, dt_s, p)
-    damping = -p.k_d * (v - vref)
     drive = res + (0.0 if anchor_mps2 is None else np.asarray(anchor_mps2, dtype=float))
-    u, _ = saturate_levels((rep - bias, damping, drive), p.max_accel_mps2)
-    state.last_u = u
-    state.started = np.ones(state.started.shape, dtype=bool)
+    u, _ = saturate_levels((rep - np.asarray(bias_mps2, float), damping, drive),
+                           p.max_accel_mps2)
     return u
 
 
 def reset(state: CommandState, mask: np.ndarray | None = None) -> None:
     """Forget the observer and last command (all, or where ``mask`` (...) is True)."""
     if mask is None:
-        for a in (state.v_filt, state.bias, state.a_model, state.last_u):
+        for a in (state.v_filt, state.bias, state.a_model, state.last_u, state.p_hat):
             a[...] = 0.0
         state.started[...] = False
         return
     m = np.asarray(mask, dtype=bool)
-    for a in (state.v_filt, state.bias, state.a_model, state.last_u):
+    for a in (state.v_filt, state.bias, state.a_model, state.last_u, state.p_hat):
         a[m] = 0.0
     state.started[m] = False

@@ -74,12 +74,30 @@ def stiffness_matrix(spec: FormationSpec, gains: Gains, h_m: float = 1e-6) -> np
         dq[2 * k].flat[k] = h_m
         dq[2 * k + 1].flat[k] = -h_m
     q = tgt[None] + dq
-    rep, res = view_control_parts(spec, gains, q, q)
+    z = np.zeros_like(q)
+    rep, res = view_control_parts(spec, gains, q, q, z, z)
     u = (rep + res).reshape(3 * n, 2, 3 * n)
     return ((u[:, 0] - u[:, 1]) / (2.0 * h_m)).T
 
 
-def loop_matrix(K: np.ndarray, m: LoopModel) -> np.ndarray:
+def damping_matrix(spec: FormationSpec, gains: Gains, h_mps: float = 1e-6) -> np.ndarray:
+    """D (3N, 3N) = d u / d p of the law at the target and rest (the volume lead's damping,
+    zero for the paper's law), 1/s."""
+    tgt = np.asarray(spec.target_enu_m, dtype=float)
+    n = spec.n
+    dv = np.zeros((2 * 3 * n, n, 3))
+    for k in range(3 * n):
+        dv[2 * k].flat[k] = h_mps
+        dv[2 * k + 1].flat[k] = -h_mps
+    q = np.broadcast_to(tgt, dv.shape)
+    if gains.volume_lead_s <= 0.0:
+        return np.zeros((3 * n, 3 * n))
+    rep, res = view_control_parts(spec, gains, q, q, dv, dv)
+    u = (rep + res).reshape(3 * n, 2, 3 * n)
+    return ((u[:, 0] - u[:, 1]) / (2.0 * h_mps)).T
+
+
+def loop_matrix(K: np.ndarray, m: LoopModel, D: np.ndarray | None = None) -> np.ndarray:
     """State matrix A of the linearised loop (see the module docstring), 1/s."""
     n = K.shape[0]
     I, Z = np.eye(n), np.zeros((n, n))  # noqa: E741 - the identity
@@ -90,24 +108,26 @@ def loop_matrix(K: np.ndarray, m: LoopModel) -> np.ndarray:
     wn = m.attitude_wn
     anchor = -m.k_anchor * np.kron(np.full((n // 3, n // 3), 1.0 / (n // 3)), np.eye(3))
     Kd = K + anchor
-    # command u = Kd q - k_d vf + xi ; xi' = k_i Kd q ; vf' = u + (p - vf)/tau_f
+    # command u = Kd q + D p - k_d vf + xi ; xi' = k_i Kd q ; vf' = u + (p - vf)/tau_f
     u_q, u_vf, u_xi = Kd, -m.k_d * I, I
+    u_p = Z if D is None else D
     rows = [
         [Z, I, Z, Z, Z, Z, Z, Z],  # q' = p
         [Z, -m.drag_per_s * I, Z, I, Z, Z, Z, Z],  # p' = att - drag p
         [Z, Z, -I / tau_a, Z, Z, I / tau_a, Z, Z],  # a' = (d - a)/tau_a
         [Z, Z, Z, Z, I, Z, Z, Z],  # att' = att'
         [Z, Z, wn * wn * I, -wn * wn * I, -2 * wn * I, Z, Z, Z],  # att''
-        [u_q / tau_d, Z, Z, Z, Z, -I / tau_d, u_vf / tau_d, u_xi / tau_d],  # d' = (u - d)/tau_d
-        [u_q, I / tau_f, Z, Z, Z, Z, u_vf - I / tau_f, u_xi],  # vf'
+        [u_q / tau_d, u_p / tau_d, Z, Z, Z, -I / tau_d, u_vf / tau_d, u_xi / tau_d],  # d'
+        [u_q, u_p + I / tau_f, Z, Z, Z, Z, u_vf - I / tau_f, u_xi],  # vf'
         [m.k_i * Kd, Z, Z, Z, Z, Z, Z, Z],  # xi'
     ]
     return np.block(rows)
 
 
-def loop_stability(K: np.ndarray, m: LoopModel, kappa: float = 1.0) -> Stability:
+def loop_stability(K: np.ndarray, m: LoopModel, kappa: float = 1.0,
+                   D: np.ndarray | None = None) -> Stability:
     """Worst non-rigid mode of the loop with potential gains scaled by ``kappa``."""
-    e = np.linalg.eigvals(loop_matrix(kappa * K, m))
+    e = np.linalg.eigvals(loop_matrix(kappa * K, m, None if D is None else kappa * D))
     e = e[np.abs(e) > RIGID_TOL]
     zeta = -e.real / np.abs(e)
     i = int(np.argmin(zeta))
@@ -119,12 +139,13 @@ def loop_stability(K: np.ndarray, m: LoopModel, kappa: float = 1.0) -> Stability
     )
 
 
-def schedule(K: np.ndarray, m: LoopModel, min_zeta: float = 0.3) -> Stability:
+def schedule(K: np.ndarray, m: LoopModel, min_zeta: float = 0.3,
+             D: np.ndarray | None = None) -> Stability:
     """The largest kappa of :data:`KAPPAS` whose worst mode has zeta >= ``min_zeta`` (or the
     best-damped one if none does); see the module docstring."""
     best: Stability | None = None
     for kappa in KAPPAS:
-        st = loop_stability(K, m, kappa)
+        st = loop_stability(K, m, kappa, D)
         if st.zeta >= min_zeta:
             return st
         if best is None or st.zeta > best.zeta:

@@ -432,7 +432,12 @@ def potential(spec: FormationSpec, gains: Gains, q: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------ every agent from its own view
 def view_control_parts(
-    spec: FormationSpec, gains: Gains, q_own: np.ndarray, q_seen: np.ndarray
+    spec: FormationSpec,
+    gains: Gains,
+    q_own: np.ndarray,
+    q_seen: np.ndarray,
+    v_own: np.ndarray | None = None,
+    v_seen: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(repulsive, restoring) of every agent from ITS OWN view, each (..., N, 3) ENU m/s^2.
 
@@ -441,7 +446,12 @@ def view_control_parts(
     estimates). With ``q_seen = q_own`` this equals :func:`all_control_parts` without damping.
     Row i equals :func:`agent_control` of agent i on those relative positions (no damping):
     repulsive = edge repulsion + non-neighbour repulsion, restoring = edge attraction +
-    volume. ``q_own``, ``q_seen``: (..., N, 3) m; leading axes broadcast (runs).
+    volume. ``q_own``, ``q_seen``: (..., N, 3) m; leading axes broadcast (runs). A NaN row of
+    ``q_seen`` is an agent not seen: its pair and tuple terms are dropped (as
+    :func:`agent_control` drops them).
+    ``v_own``, ``v_seen`` (m/s, same layout) are used only with ``gains.volume_lead_s`` > 0:
+    each volume error is then taken at alpha + lead * d(alpha)/dt, with d(alpha)/dt from the
+    velocities as the agent sees them (a lead on the volume term, ours, not the paper's).
     """
     t = _batch_table(spec)
     qo = np.asarray(q_own, float)
@@ -462,22 +472,37 @@ def view_control_parts(
             mag = gains.k_a * edge_force_magnitude(r, t.ed, t.ec, eps)
             F = mag[..., None] * _units(x, r, np.full(r.shape, sgn))
             neg = (mag < 0)[..., None]
+            F = np.where(np.isfinite(F), F, 0.0)  # unknown (NaN) agents: terms dropped
             rep += _scatter(_onehot(n, a), np.where(neg, F, 0.0))
             res += _scatter(_onehot(n, a), np.where(neg, 0.0, F))
     if len(t.ni) and gains.k_r != 0.0:
         for a, b, sgn in ((t.ni, t.nj, 1.0), (t.nj, t.ni, -1.0)):
             x, r = directed(a, b)
             mag = gains.k_r * repulsion_force_magnitude(r, t.nR, t.nc, eps)
-            rep += _scatter(_onehot(n, a), mag[..., None] * _units(x, r, np.full(r.shape, sgn)))
+            F = mag[..., None] * _units(x, r, np.full(r.shape, sgn))
+            rep += _scatter(_onehot(n, a), np.where(np.isfinite(F), F, 0.0))
+    lead = float(gains.volume_lead_s)
+    if lead > 0.0 and (v_own is None or v_seen is None):
+        raise ValueError("view_control_parts: volume_lead_s > 0 needs v_own and v_seen")
     if len(t.tup) and gains.k_v != 0.0:
         for slot in range(4):
             me = t.tup[:, slot]
             X = [qs[..., t.tup[:, v], :] - qo[..., me, :] for v in range(4)]
             X[slot] = np.zeros_like(X[slot])
-            g = volume_gradients(*X)[slot]
+            grads = volume_gradients(*X)
+            g = grads[slot]
             a_now = np.einsum("...k,...k->...", X[1] - X[0], cross(X[2] - X[0], X[3] - X[0]))
-            w = -gains.k_v * volume_slope(a_now / 6.0 - t.alpha, gains)
-            res += _scatter(_onehot(n, me), w[..., None] * g)
+            err = a_now / 6.0 - t.alpha
+            if lead > 0.0:
+                vo = np.asarray(v_own, float)
+                vs = np.asarray(v_seen, float)
+                V = [vs[..., t.tup[:, v], :] for v in range(4)]
+                V[slot] = vo[..., me, :]
+                rate = sum(np.einsum("...k,...k->...", grads[v], V[v]) for v in range(4))
+                err = err + lead * np.nan_to_num(rate)
+            w = -gains.k_v * volume_slope(err, gains)
+            G = w[..., None] * g
+            res += _scatter(_onehot(n, me), np.where(np.isfinite(G), G, 0.0))
     return rep, res
 
 

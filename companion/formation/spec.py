@@ -62,6 +62,10 @@ class Gains:
     volume_potential: str = "quadratic"
     huber_delta_m3: float = 1.0
     barrier_epsilon_m: float = 0.01
+    volume_lead_s: float = 0.0
+    """flown law only (:func:`companion.formation.law.view_control_parts`): the volume error is
+    taken at alpha + volume_lead_s * d(alpha)/dt (a lead: damping on the stiff volume mode);
+    0 = the paper's law"""
 
 
 def _as_array(x: object, dtype: type = float) -> np.ndarray:

@@ -1,0 +1,107 @@
+"""From a mission to the flown command: gains, schedule and parameters (pure, no I/O).
+
+``companion run`` and ``companion simulate --model flight`` both call :func:`flight_setup`,
+so they fly the same gains. The schedule is computed for the vehicle response the mission
+names (``[vehicle] response`` and ``autopilot``: the emulator's model of that autopilot, the
+one definition in :mod:`flightmodel.response`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from companion.control.command import FlightParams, formation_scale, normalised_gains
+from companion.control.stability import (
+    LoopModel,
+    Stability,
+    damping_matrix,
+    loop_stability,
+    scaled_gains,
+    schedule,
+    stiffness_matrix,
+)
+from companion.formation.spec import FormationSpec, Gains
+from flightmodel.response import ResponseParams, response_params
+
+#: the emulator's attitude-tracking lag 2 zeta / omega_n (omega_n = 15 rad/s, zeta = 1), s
+ATTITUDE_LAG_S = 2.0 / 15.0
+#: neighbour delay assumed by the schedule: one control period plus transport, s
+TRANSPORT_DELAY_S = 0.005
+
+
+@dataclass(frozen=True)
+class FlightSetup:
+    """What the flown command needs, derived from the mission."""
+
+    params: FlightParams
+    gains: Gains  # the law's gains as flown (normalised, lead, scheduled)
+    scale: float  # s = L / 2 m
+    kappa: float  # the schedule's factor on k_a, k_r, k_v
+    stability: Stability | None  # the worst mode with the flown gains (None: no target shape)
+    anchor_m: np.ndarray  # (3,) ENU anchor point c*
+    response: ResponseParams  # the vehicle response the schedule assumed
+    loop: LoopModel
+
+
+def loop_model(mission: Any, response: ResponseParams, k_d: float) -> LoopModel:
+    """The linearised-loop model of a mission's vehicle and command path."""
+    c = mission.controller
+    rate = max(10.0, float(mission.mission.rate_hz))
+    return LoopModel(
+        k_d=k_d,
+        lag_s=response.lag_s,
+        drag_per_s=response.drag_per_s,
+        delay_s=1.0 / rate + TRANSPORT_DELAY_S,
+        rate_hz=rate,
+        velocity_filter_s=float(c.velocity_filter_s) if c.law == "flight" else 1e-4,
+        k_i=0.0,
+        k_anchor=float(c.k_anchor) if (c.law == "flight" and c.anchor == "centroid") else 0.0,
+    )
+
+
+def flight_setup(mission: Any, response: str | None = None,
+                 autopilot: str | None = None) -> FlightSetup:
+    """The flown gains and parameters of ``mission`` (a loaded :class:`Mission`), for its
+    ``[vehicle]`` response and autopilot unless ``response`` / ``autopilot`` are given."""
+    spec: FormationSpec = mission.formation_spec()
+    c = mission.controller
+    base = mission.gains()
+    resp = response_params(response or mission.vehicle.response,
+                           autopilot or mission.vehicle.autopilot)
+    flight = c.law == "flight"
+    s = formation_scale(spec) if (flight and c.normalise) else 1.0
+    g = normalised_gains(base, s) if flight else base
+    if flight:
+        g = replace(g, volume_lead_s=float(c.volume_lead_s))
+    lm = loop_model(mission, resp, float(base.k_d))
+    st: Stability | None = None
+    kappa = 1.0
+    if spec.target_enu_m is not None:
+        K = stiffness_matrix(spec, g)
+        D = damping_matrix(spec, g)
+        if flight and c.schedule:
+            st = schedule(K, lm, float(c.min_damping), D)
+            kappa = st.kappa
+        else:
+            st = loop_stability(K, lm, 1.0, D)
+    g = scaled_gains(g, kappa)
+    starts = np.array([a.start for a in mission.agents], dtype=float)
+    anchor = (np.asarray(c.anchor_point, dtype=float) if c.anchor_point is not None
+              else starts.mean(axis=0))
+    params = FlightParams(
+        law=c.law,
+        k_d=float(base.k_d),
+        max_accel_mps2=float(mission.limits.max_accel_mps2),
+        velocity_filter_s=float(c.velocity_filter_s),
+        position_blend_s=float(c.position_blend_s),
+        bias_limit_mps2=float(c.bias_limit_mps2),
+        lag_s=resp.lag_s + ATTITUDE_LAG_S,
+        drag_per_s=resp.drag_per_s,
+        anchor=c.anchor,
+        k_anchor=float(c.k_anchor),
+    )
+    return FlightSetup(params=params, gains=g, scale=s, kappa=kappa, stability=st,
+                       anchor_m=anchor, response=resp, loop=lm)
