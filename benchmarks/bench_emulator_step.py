@@ -138,7 +138,7 @@ def main() -> int:
     print("| case | CPU us per simulated s | us per substep | % of one core at real time |")
     print("|---|---|---|---|")
     costs = {}
-    for response in ("ideal", "realistic"):
+    for response in ("ideal", "realistic", "arducopter"):
         for tick in (250.0, 50.0):
             # best of 3: the machine is shared, the minimum is the physics' own cost
             c = min(cost_per_sim_second(response, tick, args.seconds / 3) for _ in range(3))

@@ -43,6 +43,7 @@ from pydantic import (
 )
 
 from companion.errors import UserError
+from flightmodel.response import ResponseName
 
 DEFAULT_ORIGIN = {"lat": 47.397742, "lon": 8.545594, "alt": 488.0}  # PX4 SITL home
 DEFAULT_START_ALT_M = 3.0
@@ -181,7 +182,7 @@ class TransportSection(_Section):
 
 class VehicleSection(_Section):
     autopilot: Literal["px4", "ardupilot"] = "px4"
-    response: Literal["ideal", "realistic"] = "ideal"
+    response: ResponseName = "ideal"
 
 
 class AgentConfig(_Section):

@@ -2,10 +2,11 @@
 
 :class:`Airframe` couples the rigid body (:mod:`sim_bridge.dynamics`), the paper's
 input-output linearization (:mod:`sim_bridge.linearization`) and the selected response
-(:mod:`sim_bridge.response`). The autopilot calls :meth:`Airframe.step` once per tick with a
-kinematic acceleration command (ENU, m/s^2, 0 = hover) and a yaw command; the airframe runs
-fixed RK4 substeps at ``params.physics_rate_hz`` (default 500 Hz), re-evaluating the
-linearization at every substep (inputs held over a substep).
+(:mod:`flightmodel.response` via :mod:`sim_bridge.response`). The autopilot calls
+:meth:`Airframe.step` once per tick with a kinematic acceleration command (ENU, m/s^2,
+0 = hover) and a yaw command; the airframe runs fixed RK4 substeps at
+``params.physics_rate_hz`` (default 500 Hz), re-evaluating the linearization at every substep
+(inputs held over a substep).
 
 Frames: local ENU from the vehicle's home (z up), body FLU, yaw from east CCW. The MAVLink
 views (:meth:`attitude_ned`, :meth:`quaternion_ned`, :meth:`angular_velocity_frd`) use NED and
@@ -36,17 +37,27 @@ class Airframe:
     """One emulated quadcopter: rigid body + linearization + response model."""
 
     def __init__(
-        self, params: QuadParams | None = None, response: str = "ideal", yaw_rad: float = 0.0
+        self,
+        params: QuadParams | None = None,
+        response: str = "ideal",
+        yaw_rad: float = 0.0,
+        autopilot: str = "px4",
+        bias_enu_mps2: tuple[float, float, float] | None = None,
+        bias_key: int = 0,
     ) -> None:
         """A vehicle at rest on the ground at its home, heading ``yaw_rad`` (ENU, from east, CCW).
 
-        ``response``: "ideal" (the paper's linearization) or "realistic" (PX4-like lag, limits
-        and drag, see :mod:`sim_bridge.response`). Raises ValueError on bad parameters.
+        ``response``: a name of :data:`flightmodel.response.RESPONSES` ("ideal": the paper's
+        linearization; "realistic": like ``autopilot``'s real autopilot, "px4_sih" or
+        "arducopter"). ``bias_enu_mps2``: the vehicle's realisation bias [m/s^2 ENU]; None =
+        the response's seeded draw for ``bias_key`` (the emulator instance). Raises ValueError
+        on bad parameters.
         """
         self.params = params or QuadParams()
         self.params.validate()
         self.response_name = response
-        self._response = make_response(response, self.params.g_mps2)
+        self._response = make_response(response, autopilot, bias_enu_mps2, bias_key,
+                                       self.params.g_mps2)
         self._lin = Linearization(self.params)
         p = self.params
         self._inv_m = 1.0 / p.mass_kg
@@ -100,8 +111,8 @@ class Airframe:
         ``accel_cmd_enu_mps2``: kinematic acceleration (ENU m/s^2, 0 = hover, any 3-sequence);
         ``yaw_cmd_rad``: heading command (ENU, from east, CCW; slewed at max_yaw_rate_radps);
         ``motors_on``: False = disarmed, zero thrust and torque; ``shaped``: False bypasses the
-        response model's lag and limits (for the autopilot's own position/velocity loops;
-        the realistic response's drag still acts).
+        response model's lag, limits and bias (for the autopilot's own position/velocity
+        loops; the response's drag still acts).
         """
         if not dt_s > 0.0:
             return
@@ -204,6 +215,11 @@ class Airframe:
                 a * cth * cph - self._g - d * vz,
             ]
         )
+
+    @property
+    def response_bias_enu_mps2(self) -> tuple[float, float, float]:
+        """The vehicle's realisation bias [m/s^2 ENU] added to shaped commands."""
+        return self._response.bias
 
     @property
     def euler_enu_rad(self) -> tuple[float, float, float]:

@@ -47,15 +47,19 @@ class EmulatedVehicle:
         api_target_port: int | None = None,
         api_bind_port: int | None = None,
         gcs_bind_port: int | None = None,
+        response_bias_enu: tuple[float, float, float] | None = None,
     ) -> None:
         """Create and bind the vehicle (raises OSError when a port is taken, ValueError on
-        bad arguments)."""
+        bad arguments). ``response``: a name of :data:`flightmodel.response.RESPONSES`
+        ("realistic" follows ``autopilot``); ``response_bias_enu``: the realisation bias
+        [m/s^2 ENU], None = the response's seeded draw for this instance."""
         if instance < 0:
             raise ValueError("instance must be >= 0")
         self.instance = instance
         self.sysid = instance + 1
         self.params = ParamTable.for_autopilot(autopilot, self.sysid)
-        self.airframe = Airframe(response=response)
+        self.airframe = Airframe(response=response, autopilot=autopilot,
+                                 bias_enu_mps2=response_bias_enu, bias_key=instance)
         self.autopilot = Autopilot(autopilot, self.params, home_alt_amsl_m=home[2])
         self.endpoint = Endpoint(instance, self.autopilot, self.params, home, gcs_port,
                                  api_target_port, api_bind_port, gcs_bind_port)

@@ -20,6 +20,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from benchmarks.probe_figures import (
+    ARDUCOPTER,
+    FIGURES,
+    PX4_TRUTH,
+    airframe_figures,
+    tolerance,
+)
+from flightmodel.response import ARDUCOPTER as AC_PARAMS
+from flightmodel.response import PX4_SIH, PX4_SIH_PROBE_BIAS_ENU, ScalarResponse
 from sim_bridge.airframe import Airframe
 from sim_bridge.dynamics import QuadParams, derivatives, derivatives_reference
 from sim_bridge.linearization import (
@@ -29,7 +38,7 @@ from sim_bridge.linearization import (
     Linearization,
     desired_attitude,
 )
-from sim_bridge.response import RealisticResponse, make_response
+from sim_bridge.response import IdealResponse, make_response
 
 TAU = 2.0 * 1.0 / 15.0  # attitude-loop delay 2 zeta / omega_n [s]
 DT = 0.02  # autopilot tick used by the tests [s] (50 Hz, the slowest tick the facade serves)
@@ -309,35 +318,61 @@ def probe(response: str) -> tuple[float, float]:
     return v3, float(a.velocity_enu_mps[1])
 
 
-def test_realistic_probe_matches_px4():
-    v3, v6 = probe("realistic")
-    assert v3 == pytest.approx(1.20, rel=0.20)  # real PX4 SITL (SIH): 1.20 m/s
-    assert v6 == pytest.approx(-0.84, rel=0.20)  # real PX4 SITL (SIH): -0.84 m/s
+def assert_figures_within(got: np.ndarray, ref: np.ndarray) -> None:
+    bad = [f"{n}: {g:+.3f} vs {r:+.3f}" for n, g, r, t in
+           zip(FIGURES, got, ref, tolerance(ref), strict=True) if abs(g - r) > t]
+    assert not bad, bad
+
+
+def test_realistic_px4_probe_matches_px4_sih_truth():
+    # REAL_SITL.md §1 with the probe vehicle's bias (fitted by benchmarks/fit_response.py)
+    got = airframe_figures(lambda: Airframe(response="realistic", autopilot="px4",
+                                            bias_enu_mps2=PX4_SIH_PROBE_BIAS_ENU))
+    assert_figures_within(got, PX4_TRUTH)
+    # without a bias, SIH's 1 /s drag alone keeps moving after (b): the bias matters
+    unbiased = airframe_figures(lambda: Airframe(response="px4_sih", bias_enu_mps2=(0, 0, 0)))
+    assert unbiased[4] > PX4_TRUTH[4] + tolerance(PX4_TRUTH)[4]
+    # after the step of (b) PX4 stops within 1-2 s: far below the old realistic model's 1.11
+    assert abs(got[4]) < 0.2
+
+
+def test_realistic_ardupilot_probe_matches_arducopter():
+    got = airframe_figures(lambda: Airframe(response="realistic", autopilot="ardupilot"))
+    assert_figures_within(got, ARDUCOPTER)
+    same = airframe_figures(lambda: Airframe(response="arducopter", autopilot="px4"))
+    np.testing.assert_array_equal(got, same)  # the name picks the model, whatever the flavour
 
 
 def test_ideal_probe_is_the_point_mass_up_to_the_attitude_lag():
     v3, v6 = probe("ideal")
     assert v3 == pytest.approx(3.0 - TAU, abs=0.02)  # point mass 3.0; emulator prototype 2.93
     assert v6 == pytest.approx(TAU, abs=0.02)  # v_DI(6 - tau): the reversal is late by tau
+    assert isinstance(Airframe(response="ideal", autopilot="ardupilot")._response,
+                      IdealResponse)  # bit-identical to the paper's linearization
 
 
-def test_realistic_response_limits_tilt_and_jerk():
-    r = RealisticResponse()
+def test_px4_response_limits_tilt_and_accel_and_arducopter_limits_jerk():
+    r = ScalarResponse(PX4_SIH)
     h = 0.002
-    prev = (0.0, 0.0, 0.0)
     for _ in range(5000):
         out = r.shape(50.0, 0.0, 50.0, h)
-        jerk = math.dist(out, prev) / h
-        assert jerk <= r.c.max_jerk_mps3 + 1e-9
+    assert out[0] == pytest.approx(PX4_SIH.accel_max_hor_mps2, rel=1e-6)  # 5 < g tan 45 deg
+    assert out[2] == pytest.approx(PX4_SIH.accel_max_up_mps2, rel=1e-6)
+    r = ScalarResponse(AC_PARAMS)
+    prev = (0.0, 0.0, 0.0)
+    for _ in range(2000):
+        out = r.shape(3.0, 4.0, -2.0, h)
+        assert math.hypot(out[0] - prev[0], out[1] - prev[1]) / h <= AC_PARAMS.jerk_max_hor_mps3 \
+            + 1e-9
+        assert abs(out[2] - prev[2]) / h <= AC_PARAMS.jerk_max_vert_mps3 + 1e-9
         prev = out
-    assert out[0] == pytest.approx(r.c.max_accel_hor_mps2, rel=1e-3)  # 5 < g tan 45 deg
-    assert out[2] == pytest.approx(r.c.max_accel_up_mps2, rel=1e-3)
+    assert out == pytest.approx((3.0, 4.0, -2.0))  # 5 m/s^2 < g tan 30 deg: reached
     with pytest.raises(ValueError, match="unknown"):
         make_response("sporty")
 
 
-def test_unshaped_commands_bypass_the_lag_but_not_the_drag():
-    a = Airframe(response="realistic")
+def test_unshaped_commands_bypass_the_lag_and_bias_but_not_the_drag():
+    a = Airframe(response="realistic", bias_enu_mps2=(0.0, 0.0, 0.3))
     a.reset((0.0, 0.0, 5.0))
     for _ in range(100):
         a.step(DT, np.array([1.0, 0.0, 0.0]), 0.0, True, shaped=False)
@@ -345,8 +380,22 @@ def test_unshaped_commands_bypass_the_lag_but_not_the_drag():
     ideal.reset((0.0, 0.0, 5.0))
     for _ in range(100):
         ideal.step(DT, np.array([1.0, 0.0, 0.0]), 0.0, True)
-    v, vi = a.velocity_enu_mps[0], ideal.velocity_enu_mps[0]
-    assert 0.5 * vi < v < 0.95 * vi  # faster than the lagged probe, slower than ideal (drag)
+    v, vi = a.velocity_enu_mps, ideal.velocity_enu_mps
+    assert 0.4 * vi[0] < v[0] < 0.95 * vi[0]  # drag 1 /s: slower than ideal
+    assert abs(v[2]) < 1e-3  # no bias on the autopilot's own loops (0.3 m/s^2 x 2 s: 0.6)
+
+
+def test_seeded_bias_per_instance_in_the_documented_range():
+    hor, vert = [], []
+    for inst in range(40):
+        b = Airframe(response="realistic", bias_key=inst).response_bias_enu_mps2
+        assert b == Airframe(response="px4_sih", bias_key=inst).response_bias_enu_mps2
+        hor.append(math.hypot(b[0], b[1]))
+        vert.append(abs(b[2]))
+    assert 0.16 <= min(hor) and max(hor) <= 0.42 and max(hor) - min(hor) > 0.15
+    assert 0.03 <= min(vert) and max(vert) <= 0.07
+    assert Airframe(response="realistic", autopilot="ardupilot",
+                    bias_key=3).response_bias_enu_mps2 == (0.0, 0.0, 0.0)
 
 
 # ---------------------------------------------------------------- robustness
@@ -362,7 +411,8 @@ command = st.tuples(
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.lists(command, min_size=1, max_size=60), st.sampled_from(["ideal", "realistic"]))
+@given(st.lists(command, min_size=1, max_size=60),
+       st.sampled_from(["ideal", "px4_sih", "arducopter"]))
 def test_random_commands_never_produce_nan_or_go_underground(cmds, response):
     a = Airframe(response=response)
     a.reset((0.0, 0.0, 3.0))

@@ -31,8 +31,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="emulated autopilot flavour (default: the mission's [vehicle] autopilot)",
     )  # fmt: skip
     p.add_argument(
-        "--response", choices=("ideal", "realistic"), default=None,
-        help="emulated vehicle response (default: the mission's [vehicle] response)",
+        "--response", default=None, metavar="NAME",
+        help="emulated vehicle response: ideal, realistic (like the flavour's real autopilot), "
+        "px4_sih or arducopter (default: the mission's [vehicle] response)",
     )  # fmt: skip
     p.add_argument(
         "--timeout", type=float, default=None, metavar="S",
@@ -74,8 +75,12 @@ def run(args: argparse.Namespace) -> int:
     """Handler: fly, print the summary, return 0 on success, 1 on failure, 130 if interrupted."""
     import sys
 
+    from flightmodel.response import RESPONSES
     from sim_bridge.launcher import FlyOptions, fly, summary_lines
 
+    if args.response is not None and args.response not in RESPONSES:
+        raise UserError(f"--response: {args.response!r} unknown; use one of "
+                        f"{', '.join(RESPONSES)}")
     if not args.mission.is_file():
         raise UserError(f"{args.mission}: file not found; give a mission .toml file")
     opts = FlyOptions(

@@ -27,8 +27,13 @@ def add_vehicle_options(p: argparse.ArgumentParser) -> None:
                    help="autopilot flavour seen on the wire (default px4)")
     p.add_argument("--home", default=None, metavar="LAT,LON,ALT",
                    help="home (deg, deg, m AMSL); default PX4 SITL's 47.397742,8.545594,488")
-    p.add_argument("--response", default="ideal", metavar="ideal|realistic",
-                   help="ideal = the paper's linearization; realistic = PX4-like lag/limits")
+    p.add_argument("--response", default="ideal", metavar="NAME",
+                   help="vehicle response: ideal (the paper's linearization, default), realistic "
+                   "(like the flavour's real autopilot), px4_sih or arducopter")
+    p.add_argument("--response-bias", default="auto", metavar="auto|none|N,E,D",
+                   help="realisation bias of the accel setpoints in m/s^2 (NED): auto = the "
+                   "response's seeded per-instance draw (px4_sih: 0.16-0.42 horizontal), none "
+                   "= 0, or explicit components")
     p.add_argument("--gcs-port", default="14550", metavar="P",
                    help="GCS link target port on 127.0.0.1 (default 14550; 0 = no GCS link)")
     p.add_argument("--tick-hz", default="250", metavar="HZ",
@@ -51,8 +56,12 @@ def vehicle_options(args: argparse.Namespace) -> dict:
 
     if args.autopilot not in ("px4", "ardupilot"):
         raise UserError(f"--autopilot: {args.autopilot!r} unknown; use px4 or ardupilot")
-    if args.response not in ("ideal", "realistic"):
-        raise UserError(f"--response: {args.response!r} unknown; use ideal or realistic")
+    from flightmodel.response import RESPONSES
+
+    if args.response not in RESPONSES:
+        raise UserError(f"--response: {args.response!r} unknown; use one of "
+                        f"{', '.join(RESPONSES)}")
+    bias = parse_response_bias(args.response_bias)
     home = DEFAULT_HOME
     if args.home is not None:
         try:
@@ -68,7 +77,25 @@ def vehicle_options(args: argparse.Namespace) -> dict:
     if not 50.0 <= tick <= 2000.0:
         raise UserError(f"--tick-hz: {tick:g} out of range [50, 2000]; e.g. 250")
     return {"autopilot": args.autopilot, "home": home, "response": args.response,
-            "gcs_port": gcs, "tick_hz": tick}
+            "gcs_port": gcs, "tick_hz": tick, "response_bias": bias}
+
+
+def parse_response_bias(text: str) -> tuple[float, float, float] | None:
+    """``--response-bias``: None for "auto", zeros for "none", else "N,E,D" m/s^2 -> ENU."""
+    import math
+
+    if text == "auto":
+        return None
+    if text == "none":
+        return (0.0, 0.0, 0.0)
+    fix = "give auto, none or N,E,D in m/s^2, e.g. -0.12,-0.25,0.03"
+    try:
+        n, e, d = (float(x) for x in text.split(","))
+    except ValueError:
+        raise UserError(f"--response-bias: {text!r} is not auto, none or N,E,D; {fix}") from None
+    if not all(math.isfinite(x) and abs(x) <= 5.0 for x in (n, e, d)):
+        raise UserError(f"--response-bias: {text!r}: each component must be within +-5; {fix}")
+    return (e, n, -d)
 
 
 def check_ports(instances: list[int], gcs_port: int) -> None:
@@ -104,7 +131,8 @@ def open_vehicles(instances: list[int], opts: dict, homes: list | None = None) -
         for k, i in enumerate(instances):
             home = homes[k] if homes else opts["home"]
             made.append(EmulatedVehicle(i, opts["autopilot"], home, opts["response"],
-                                        opts["gcs_port"]))
+                                        opts["gcs_port"],
+                                        response_bias_enu=opts.get("response_bias")))
     except OSError as exc:
         for v in made:
             v.close()
@@ -143,8 +171,10 @@ def run(args: argparse.Namespace) -> int:
     vehicles = open_vehicles([inst], opts)
     gcs = (f"gcs 127.0.0.1:{18570 + inst} -> 127.0.0.1:{opts['gcs_port']}"
            if opts["gcs_port"] else "gcs off")
+    b = vehicles[0].airframe.response_bias_enu_mps2
+    bias = f" (bias NED {b[1]:+.2f},{b[0]:+.2f},{-b[2]:+.2f} m/s^2)" if any(b) else ""
     label = (f"vehicle: instance {inst} sysid {inst + 1} {opts['autopilot']} "
-             f"{opts['response']}: api 127.0.0.1:{14580 + inst} -> 127.0.0.1:{14540 + inst}, "
+             f"{opts['response']}{bias}: api 127.0.0.1:{14580 + inst} -> 127.0.0.1:{14540 + inst}, "
              f"{gcs}, home {opts['home'][0]:.7f},{opts['home'][1]:.7f},{opts['home'][2]:.1f}")
     sys.stdout.flush()
     return run_loop(vehicles, opts, label, f"vehicle: instance {inst}")
