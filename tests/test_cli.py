@@ -13,3 +13,11 @@ def test_sim_bridge_help() -> None:
     result = run_cli("sim-bridge", "--help")
     assert result.returncode == 0
     assert "usage: sim-bridge" in result.stdout
+
+
+def test_sim_bridge_fly_refuses_an_unknown_response_in_one_line() -> None:
+    result = run_cli("sim-bridge", "fly", "configs/paper_tetrahedron.toml", "--response", "fast")
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert lines == ["sim-bridge: error: --response: 'fast' unknown; use one of ideal, "
+                     "realistic, px4_sih, arducopter"]

@@ -204,6 +204,8 @@ def test_toml_syntax_error_has_line_and_column(tmp_path: Path) -> None:
          "volume_potential: 'huber' is not allowed; use 'quadratic' or 'pseudo_huber'"),
         (before('[vehicle]\nautopilot = "betaflight"'), "m.toml: vehicle.autopilot: "
          "'betaflight' is not allowed; use 'px4' or 'ardupilot'"),
+        (before('[vehicle]\nresponse = "sporty"'), "m.toml: vehicle.response: 'sporty' is not "
+         "allowed; use 'ideal', 'realistic', 'px4_sih' or 'arducopter'"),
         (MINIMAL.replace('name = "mini"', 'name = "a/b"'), "m.toml: mission.name: 'a/b' is not "
          "a valid name"),
         (before("[limits]\ngeofence_min_alt_m = 50.0"), "m.toml: limits.geofence_max_alt_m: 40 m "

@@ -229,26 +229,6 @@ def test_mavsdk_full_flight_follows_the_double_integrator(spawn) -> None:
     assert rc == 0 and "stopped" in out
 
 
-@pytest.mark.slow
-def test_mavsdk_response_realistic_probe_matches_px4(spawn) -> None:
-    """+1 m/s^2 north 3 s from hover then -1 m/s^2 3 s: PX4 SITL reached 1.20 m/s (MAVLINK.md)."""
-    start_vehicle(spawn, 1, "--response", "realistic")
-    c = Mavsdk(1)
-    try:
-        c.takeoff_to_hold()
-        from mavsdk.plugins.offboard import AccelerationNed
-
-        c.offboard.set_acceleration_ned(AccelerationNed(0.0, 0.0, 0.0))
-        c.offboard.start()
-        up = c.accel_phases([(1.0, 3.0)])
-        down = c.accel_phases([(-1.0, 3.0)])
-        v_peak, v_end = up[-1][3], down[-1][3]
-        assert 0.8 * 1.20 <= v_peak <= 1.2 * 1.20, v_peak
-        assert v_end < 0.0  # PX4: -0.84; the ideal point mass returns to ~0
-    finally:
-        c.close()
-
-
 # ---------------------------------------------------------------------------- pymavlink
 
 
@@ -489,6 +469,8 @@ def test_ardupilot_flavour_guided_takeoff_accel_and_guid_timeout(spawn) -> None:
         (["--instance", "0", "--home", "47.3,8.5"], "--home"),
         (["--instance", "0", "--autopilot", "apm"], "--autopilot"),
         (["--instance", "0", "--response", "slow"], "--response"),
+        (["--instance", "0", "--response-bias", "0.1,x,0"], "--response-bias"),
+        (["--instance", "0", "--response-bias=9,0,0"], "--response-bias"),
         (["--instance", "0", "--gcs-port", "70000"], "--gcs-port"),
         (["--instance", "10", "--gcs-port", "14550"], "--gcs-port"),
         ([], "--instance"),

@@ -88,7 +88,7 @@ def parse_response_bias(text: str) -> tuple[float, float, float] | None:
         return None
     if text == "none":
         return (0.0, 0.0, 0.0)
-    fix = "give auto, none or N,E,D in m/s^2, e.g. -0.12,-0.25,0.03"
+    fix = "give auto, none or N,E,D in m/s^2, e.g. --response-bias=-0.12,-0.25,0.03"
     try:
         n, e, d = (float(x) for x in text.split(","))
     except ValueError:
