@@ -58,14 +58,15 @@ physical (drag, lag, jerk, limits); the probe table is only the fit's target.
   in it) by linear least squares. The best drag is 1.0 /s, SIH's own value, with lag 0.2 s; the
   bias of REAL_SITL's probe vehicle comes out as :data:`PX4_SIH_PROBE_BIAS_ENU`
   (0.28 m/s^2 horizontally, 0.03 m/s^2 vertically, inside the independently measured ranges).
-  How the probe figures relate to the bias: the model is linear below the limits, so a vehicle
-  with bias ``b`` moves like the unbiased one plus ``b`` integrated through the drag
-  (velocity ``+ b (1 - exp(-t)) `` after ``t`` s at 1 /s); REAL_SITL's PX4 truth figures are
-  the probe vehicle with *its* bias. Without it, drag 1 /s alone travels 1.0 m instead of
-  0.59 m on probe (a) and keeps 0.34 m/s instead of 0.09 at 4 s on (b). With the fitted bias
-  every figure is within 0.30 of its tolerance. The emulator reproduces
-  the real figures with that bias (``sim-bridge vehicle --response-bias``); other vehicles get
-  their own seeded bias.
+  How the probe figures relate to the bias: below the limits the model is linear, so a
+  vehicle with bias ``b`` moves like the unbiased one plus the response to a constant ``b``
+  (after ``t`` s at drag 1 /s, about ``b (1 - exp(-t))`` m/s more velocity along ``b``).
+  REAL_SITL's PX4 truth figures are the probe vehicle's, with *its* bias: without it, drag
+  1 /s and lag 0.2 s travel 1.19 m instead of 0.59 m on probe (a) and keep 0.34 m/s instead of
+  0.09 at 4 s on (b); with the fitted bias every figure is within 0.30 of its tolerance. The
+  emulator reproduces the real figures with that bias (``sim-bridge vehicle --response-bias``);
+  every other vehicle gets its own seeded bias (a different probe result: e.g. instance 40's
+  bias makes (a) travel 0.34 m).
 - ``arducopter``: jerk limit, lag and drag on a grid: jerk 6.5 m/s^3 (ArduCopter's default is
   5; the fit's higher value makes up for the emulator's attitude lag, which ArduCopter's
   tracking loops would correct), lag 0.05 s, drag 0. All eight figures within 0.14 of their
