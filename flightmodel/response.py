@@ -412,7 +412,7 @@ class PointMassBatch:
     (the linearization of ``sim_bridge``'s rigid body, default 15 rad/s, zeta 1), then
     ``v' = a - drag v``, ``p' = v``; vertical without the attitude lag. Integrated exactly for
     the command held over each substep (zero-order hold, as the emulator's RK4 substeps).
-    State: :attr:`p`, :attr:`v` (ENU m, m/s), shape ``shape + (3,)``.
+    State: :attr:`p`, :attr:`v` (ENU m, m/s), shape ``shape + (3,)``; set by :meth:`reset`.
     """
 
     def __init__(
@@ -430,13 +430,11 @@ class PointMassBatch:
         self.shape = self.response.shape
         self.omega_n = float(omega_n_radps)
         self.zeta = float(zeta)
-        self.p = np.zeros(self.shape + (3,))
-        self.v = np.zeros(self.shape + (3,))
-        self.y = np.zeros(self.shape + (2,))
-        """horizontal acceleration the attitude loop realises (before drag), ENU m/s^2"""
-        self.yd = np.zeros(self.shape + (2,))
-        """its rate of change, m/s^3"""
-        self._cache: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        # per horizontal axis (p, v, y, y', u) and vertical (p, v, u): the input in the last
+        # column, so one 2-D matrix product (BLAS) advances every vehicle and axis
+        self._xh = np.zeros(self.shape + (2, 5))
+        self._xv = np.zeros(self.shape + (3,))
+        self._cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._u = np.zeros(self.shape + (3,))
 
     def reset(
@@ -452,18 +450,21 @@ class PointMassBatch:
             np.asarray(p_enu, float), self.shape + (3,))
         v = np.zeros(self.shape + (3,)) if v_enu is None else np.broadcast_to(
             np.asarray(v_enu, float), self.shape + (3,))
-        self.p[m] = p[m]
-        self.v[m] = v[m]
-        self.y[m] = 0.0
-        self.yd[m] = 0.0
+        xh = self._xh[m]
+        xh[..., 0] = p[m][..., :2]
+        xh[..., 1] = v[m][..., :2]
+        xh[..., 2:] = 0.0
+        self._xh[m] = xh
+        self._xv[m] = np.stack((p[m][..., 2], v[m][..., 2], np.zeros_like(v[m][..., 2])), -1)
         self.response.reset(mask)
 
-    def _matrices(self, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _matrices(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """Exact zero-order-hold transition over ``h`` s, as right factors (5, 4) and (3, 2)
+        of the row states (p, v, y, y', u) and (p, v, u)."""
         got = self._cache.get(h)
         if got is not None:
             return got
         w, z, d = self.omega_n, self.zeta, self.params.drag_per_s
-        # horizontal state (p, v, y, y') and input u; vertical state (p, v) and input u
         ah = np.zeros((5, 5))
         ah[0, 1] = 1.0
         ah[1, 1], ah[1, 2] = -d, 1.0
@@ -472,9 +473,7 @@ class PointMassBatch:
         av = np.zeros((3, 3))
         av[0, 1] = 1.0
         av[1, 1], av[1, 2] = -d, 1.0
-        eh = _expm(ah * h)
-        ev = _expm(av * h)
-        got = (eh[:4, :4].T.copy(), eh[:4, 4].copy(), ev[:2, :2].T.copy(), ev[:2, 2].copy())
+        got = (_expm(ah * h)[:4, :].T.copy(), _expm(av * h)[:2, :].T.copy())
         if len(self._cache) > 16:
             self._cache.clear()
         self._cache[h] = got
@@ -485,23 +484,33 @@ class PointMassBatch:
         (..., 3) [m/s^2 ENU], held over the substep."""
         u = self.response.command(a_cmd_enu, h)
         self._u = u
-        phi_h, gam_h, phi_v, gam_v = self._matrices(h)
-        # horizontal: stack (p, v, y, y') per axis as (..., 2, 4)
-        xh = np.stack((self.p[..., :2], self.v[..., :2], self.y, self.yd), axis=-1)
-        xh = xh @ phi_h + u[..., :2, None] * gam_h
-        self.p[..., :2] = xh[..., 0]
-        self.v[..., :2] = xh[..., 1]
-        self.y = xh[..., 2].copy()
-        self.yd = xh[..., 3].copy()
-        xv = np.stack((self.p[..., 2], self.v[..., 2]), axis=-1)
-        xv = xv @ phi_v + u[..., 2, None] * gam_v
-        self.p[..., 2] = xv[..., 0]
-        self.v[..., 2] = xv[..., 1]
+        mh, mv = self._matrices(h)
+        xh, xv = self._xh, self._xv
+        xh[..., 4] = u[..., :2]
+        xh[..., :4] = (xh.reshape(-1, 5) @ mh).reshape(xh.shape[:-1] + (4,))
+        xv[..., 2] = u[..., 2]
+        xv[..., :2] = (xv.reshape(-1, 3) @ mv).reshape(xv.shape[:-1] + (2,))
+
+    @property
+    def p(self) -> np.ndarray:
+        """Positions, ENU m, shape ``shape + (3,)`` (a new array)."""
+        out = np.empty(self.shape + (3,))
+        out[..., :2] = self._xh[..., 0]
+        out[..., 2] = self._xv[..., 0]
+        return out
+
+    @property
+    def v(self) -> np.ndarray:
+        """Velocities, ENU m/s, shape ``shape + (3,)`` (a new array)."""
+        out = np.empty(self.shape + (3,))
+        out[..., :2] = self._xh[..., 1]
+        out[..., 2] = self._xv[..., 1]
+        return out
 
     @property
     def acceleration(self) -> np.ndarray:
         """Realised kinematic acceleration at the end of the last substep [m/s^2 ENU]."""
         a = np.empty(self.shape + (3,))
-        a[..., :2] = self.y
+        a[..., :2] = self._xh[..., 2]
         a[..., 2] = self._u[..., 2]
         return a - self.params.drag_per_s * self.v
