@@ -182,6 +182,8 @@ class TransportSection(_Section):
 class VehicleSection(_Section):
     autopilot: Literal["px4", "ardupilot"] = "px4"
     response: Literal["ideal", "realistic"] = "ideal"
+    estimate: Literal["auto", "none", "px4_ekf2", "ardupilot_ekf3"] = "auto"
+    seed: int = Field(0, ge=0, le=999999, description="estimate-error seed")
 
 
 class AgentConfig(_Section):

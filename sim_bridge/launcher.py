@@ -3,9 +3,10 @@
 For a mission with N agents it starts, in this order,
 
 1. one emulated vehicle per agent: ``python -m sim_bridge vehicle --instance B+i
-   --home LAT,LON,ALT --autopilot A --response R --gcs-port 0`` (home = the agent's spawn point,
-   mission ENU -> geodetic about the mission origin), or one ``python -m sim_bridge swarm``
-   process for all of them (``vehicles_in_one_process``);
+   --home LAT,LON,ALT --autopilot A --response R --estimate E --seed S --truth-log
+   DIR/truth_<id>.jsonl --gcs-port 0`` (home = the agent's spawn point, mission ENU -> geodetic
+   about the mission origin), or one ``python -m sim_bridge swarm`` process for all of them
+   (``vehicles_in_one_process``; ``--truth-log`` then lists one file per vehicle);
 2. one companion per agent: ``python -m companion run MISSION --agent ID --mavlink
    udpin://127.0.0.1:(14540+B+i) --log DIR [--zenoh-base-port P]``;
 
@@ -70,6 +71,8 @@ class FlyOptions:
     out_dir: Path | None = None
     autopilot: str | None = None  # None: the mission's [vehicle] autopilot
     response: str | None = None  # None: the mission's [vehicle] response
+    estimate: str | None = None  # None: the mission's [vehicle] estimate
+    seed: int | None = None  # None: the mission's [vehicle] seed
     timeout_s: float | None = None  # None: derived from the mission
     instance_base: int = 0
     zenoh_base_port: int | None = None  # None: the mission's [transport] base_port
@@ -352,6 +355,8 @@ class Launcher:
         self.children: list[Child] = []
         self.autopilot = opts.autopilot or mission.vehicle.autopilot
         self.response = opts.response or mission.vehicle.response
+        self.estimate = opts.estimate or mission.vehicle.estimate
+        self.seed = mission.vehicle.seed if opts.seed is None else opts.seed
         self.ids = tuple(mission.ids)
         self.t_start = time.time()
 
@@ -401,6 +406,13 @@ class Launcher:
         tmp.write_text(json.dumps(data, indent=2) + "\n")
         tmp.replace(self.out_dir / "pids.json")
 
+    def _estimate_args(self) -> list[str]:
+        return ["--estimate", self.estimate, "--seed", str(self.seed)]
+
+    def truth_path(self, agent: int) -> Path:
+        """The ground-truth log of agent ``agent``'s vehicle in the run directory."""
+        return self.out_dir / rpt.truth_log_name(agent)
+
     def start_vehicles(self) -> None:
         homes = vehicle_homes(self.mission)
         py = [self.opts.python, "-m", "sim_bridge"]
@@ -415,6 +427,8 @@ class Launcher:
                 *py, "swarm", "--instance-base", str(b), "--count", str(len(self.ids)),
                 "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
                 "--homes", ";".join(f"{la:.9f},{lo:.9f},{al:.3f}" for la, lo, al in homes),
+                *self._estimate_args(),
+                "--truth-log", ";".join(str(self.truth_path(a)) for a in self.ids),
             ]  # fmt: skip
             if self.opts.vehicle_tick_hz is not None:
                 cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
@@ -426,6 +440,7 @@ class Launcher:
                 *py, "vehicle", "--instance", str(b + i),
                 "--home", f"{lat:.9f},{lon:.9f},{alt:.3f}",
                 "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
+                *self._estimate_args(), "--truth-log", str(self.truth_path(agent)),
             ]  # fmt: skip
             if self.opts.vehicle_tick_hz is not None:
                 cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
@@ -621,6 +636,8 @@ def check_options(mission: Any, opts: FlyOptions) -> None:
         )
     if opts.timeout_s is not None and opts.timeout_s <= 0:
         raise UserError(f"--timeout {opts.timeout_s}: must be > 0 s")
+    if opts.seed is not None and not 0 <= opts.seed <= 999999:
+        raise UserError(f"--seed {opts.seed}: use an integer 0..999999")
     if opts.zenoh_base_port is not None and not 1024 <= opts.zenoh_base_port <= 65535 - n:
         raise UserError(
             f"--zenoh-base-port {opts.zenoh_base_port}: use a port in 1024..{65535 - n}"
@@ -639,7 +656,7 @@ def make_report(
 ) -> tuple[dict[str, Any], list[Path]]:
     """Build report.json (and the plots) from the logs in ``out_dir``."""
     dt = min(0.02, 1.0 / float(mission.mission.rate_hz))
-    run = rpt.load_run(out_dir, geometry, dt_s=dt)
+    run = rpt.load_run(out_dir, geometry, dt_s=dt, origin=mission.mission.origin)
     report = rpt.build_report(
         run,
         mission=mission.mission.name,
@@ -687,7 +704,7 @@ def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
     launcher = Launcher(mission, opts, out_dir)
     title = (
         f"{mission.mission.name}: {len(mission.agents)} agents, {launcher.autopilot} "
-        f"({launcher.response}) -> {out_dir}"
+        f"({launcher.response}, estimate {launcher.estimate}) -> {out_dir}"
     )
     echo(title)
 
@@ -749,6 +766,8 @@ def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
         plots=opts.plots,
         extra={
             "response": launcher.response,
+            "estimate": launcher.estimate,
+            "seed": launcher.seed,
             "out_dir": str(out_dir),
             "wall_time_s": round(elapsed, 2),
             "timeout_s": opts.timeout_s,

@@ -7,7 +7,15 @@ Layers (kept apart so the maths is testable on synthetic logs):
   Positions are mission-frame ENU metres, times are seconds (UNIX time as logged).
 - **Log reading**: :func:`read_agent_log` parses one ``agent_<id>.jsonl`` (format in the
   contract: ``start``, ``state``, ``event`` and ``summary`` lines); a truncated last line (killed
-  process) is skipped.
+  process) is skipped. :func:`read_truth_log` parses an emulator's ground-truth log
+  ``truth_<id>.jsonl`` (:mod:`sim_bridge.truth`) into the mission's ENU frame.
+- **Truth and estimate**: the companions' logs carry what each autopilot *estimated*; with an
+  estimate-error model on (``--estimate``) that is not where the vehicles were. When every
+  agent has a truth log, the collision flag and ``min_margin_m`` (physical safety) come from the
+  truth (``margin_source = "truth"``), the estimate-based margin stays in
+  ``min_margin_estimate_m``, and ``truth`` holds the final formation errors from the truth and
+  each vehicle's estimate errors. Convergence is judged on the estimate (what the companions
+  fly on). Without truth logs, ``margin_source = "estimate"`` and ``truth`` is null.
 - **Assembly**: :func:`build_report` turns the logs of a run directory plus the mission's
   geometry into the ``report.json`` dictionary; :func:`write_report` writes it.
 - **Plots** (matplotlib, Agg backend): :func:`plot_report`.
@@ -365,6 +373,115 @@ def _num(preferred: Any, fallback: Any) -> Any:
     return preferred if isinstance(preferred, int | float) else fallback
 
 
+def truth_log_name(agent: int) -> str:
+    """File name of agent ``agent``'s ground-truth log in a run directory."""
+    return f"truth_{agent}.jsonl"
+
+
+@dataclass
+class TruthTrack:
+    """One emulated vehicle's ground truth (``truth_<id>.jsonl``) in the mission's ENU frame."""
+
+    agent: int
+    home: tuple[float, float, float] | None = None  # lat deg, lon deg, alt m AMSL
+    t: np.ndarray = field(default_factory=lambda: np.zeros(0))  # UNIX time, s
+    pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # true, ENU m
+    vel: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # true, ENU m/s
+    est_pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # estimate, ENU m
+    est_vel: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # estimate, ENU m/s
+    estimate: str | None = None  # the vehicle's estimate model name
+    bad_lines: int = 0
+
+
+def home_enu_to_mission(p_home_enu: np.ndarray, home: Sequence[float],
+                        origin: Sequence[float]) -> np.ndarray:
+    """ENU m about ``home`` (K, 3) -> ENU m about the mission ``origin`` (lat, lon, alt)."""
+    import pymap3d
+
+    p = np.asarray(p_home_enu, dtype=float).reshape(-1, 3)
+    lat, lon, alt = pymap3d.enu2geodetic(p[:, 0], p[:, 1], p[:, 2], *home)
+    e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *origin)
+    return np.stack([np.asarray(e), np.asarray(n), np.asarray(u)], axis=-1).reshape(-1, 3)
+
+
+def _origin_tuple(origin: Any) -> tuple[float, float, float]:
+    if hasattr(origin, "lat"):
+        return (float(origin.lat), float(origin.lon), float(origin.alt))
+    lat, lon, alt = origin
+    return (float(lat), float(lon), float(alt))
+
+
+def read_truth_log(path: Path, agent: int, origin: Any) -> TruthTrack | None:
+    """Parse a truth log (None if the file does not exist) and convert its positions from the
+    vehicle's home (header line) to the mission ENU about ``origin`` (an object with lat, lon,
+    alt, or a 3-tuple). Malformed lines are counted and skipped."""
+    try:
+        text = Path(path).read_text(encoding="utf-8", errors="replace")
+    except FileNotFoundError:
+        return None
+    tr = TruthTrack(agent=agent)
+    rows: list[list[float]] = []
+    for line in text.splitlines():
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            tr.bad_lines += 1
+            continue
+        if not isinstance(rec, dict):
+            tr.bad_lines += 1
+            continue
+        if rec.get("type") == "truth_start":
+            home = rec.get("home")
+            if isinstance(home, list) and len(home) == 3:
+                tr.home = (float(home[0]), float(home[1]), float(home[2]))
+            tr.estimate = rec.get("estimate")
+        elif rec.get("type") == "truth":
+            try:
+                row = [float(rec["t"])]
+                for key in ("pos", "vel", "est_pos", "est_vel"):
+                    v = rec[key]
+                    if len(v) != 3:
+                        raise ValueError(key)
+                    row += [float(x) for x in v]
+            except (KeyError, TypeError, ValueError):
+                tr.bad_lines += 1
+                continue
+            rows.append(row)
+    if not rows or tr.home is None:
+        return tr
+    a = np.asarray(rows)
+    a = a[np.argsort(a[:, 0], kind="stable")]
+    o = _origin_tuple(origin)
+    tr.t = a[:, 0]
+    tr.pos = home_enu_to_mission(a[:, 1:4], tr.home, o)
+    tr.vel = a[:, 4:7]
+    tr.est_pos = home_enu_to_mission(a[:, 7:10], tr.home, o)
+    tr.est_vel = a[:, 10:13]
+    return tr
+
+
+def estimate_errors(tr: TruthTrack) -> dict[str, Any]:
+    """A vehicle's estimate errors from its truth log: RMS and mean of est - truth per ENU axis
+    (position m, velocity m/s)."""
+    if not len(tr.t):
+        return {"samples": 0}
+    dp = tr.est_pos - tr.pos
+    dv = tr.est_vel - tr.vel
+
+    def r(x: np.ndarray) -> list[float]:
+        return [round(float(v), 4) for v in x]
+
+    return {
+        "samples": int(len(tr.t)),
+        "estimate": tr.estimate,
+        "pos_err_rms_m": r(np.sqrt(np.mean(dp * dp, axis=0))),
+        "pos_err_mean_m": r(np.mean(dp, axis=0)),
+        "vel_err_rms_mps": r(np.sqrt(np.mean(dv * dv, axis=0))),
+    }
+
+
 # --------------------------------------------------------------------------------------------
 # Assembly
 # --------------------------------------------------------------------------------------------
@@ -379,6 +496,14 @@ class RunData:
     t: np.ndarray  # (T,) common time base over the whole flight, s
     q: np.ndarray  # (T, N, 3) ENU m
     window: tuple[float, float] | None  # formation phase (start, end), s
+    truth: list[TruthTrack | None] = field(default_factory=list)  # per agent (None: no log)
+    truth_t: np.ndarray | None = None  # (Tt,) common time base of the truth, s (all agents)
+    truth_q: np.ndarray | None = None  # (Tt, N, 3) true positions, mission ENU m
+
+    @property
+    def has_truth(self) -> bool:
+        """True when every agent has a truth log and they overlap in time."""
+        return self.truth_t is not None and len(self.truth_t) > 0
 
 
 def formation_window(logs: Sequence[AgentLog]) -> tuple[float, float] | None:
@@ -392,11 +517,48 @@ def formation_window(logs: Sequence[AgentLog]) -> tuple[float, float] | None:
     return (start, end) if end > start else None
 
 
-def load_run(run_dir: Path, geometry: Geometry, dt_s: float = 0.02) -> RunData:
-    """Read every ``agent_<id>.jsonl`` of ``run_dir`` (ids from ``geometry``) and resample."""
+def load_run(run_dir: Path, geometry: Geometry, dt_s: float = 0.02,
+             origin: Any = None) -> RunData:
+    """Read every ``agent_<id>.jsonl`` of ``run_dir`` (ids from ``geometry``) and resample;
+    with the mission ``origin`` (lat, lon, alt) also every ``truth_<id>.jsonl``."""
     logs = [read_agent_log(Path(run_dir) / f"agent_{i}.jsonl", i) for i in geometry.ids]
     t, q = resample_tracks([(log.t, log.pos) for log in logs], dt_s)
-    return RunData(geometry, logs, t, q, formation_window(logs))
+    run = RunData(geometry, logs, t, q, formation_window(logs))
+    if origin is not None:
+        run.truth = [read_truth_log(Path(run_dir) / truth_log_name(i), i, origin)
+                     for i in geometry.ids]
+        if run.truth and all(tr is not None and len(tr.t) for tr in run.truth):
+            run.truth_t, run.truth_q = resample_tracks(
+                [(tr.t, tr.pos) for tr in run.truth if tr is not None], dt_s)
+    return run
+
+
+def truth_figures(run: RunData, distance_tol: float, volume_tol: float) -> dict[str, Any] | None:
+    """The report's ``truth`` sub-dictionary (None without truth logs for every agent)."""
+    if not run.has_truth:
+        return None
+    g = run.geometry
+    tt, tq = run.truth_t, run.truth_q
+    assert tt is not None and tq is not None
+    margins = pair_margins(tq, g.collision_m)
+    out: dict[str, Any] = {
+        "min_margin_m": float(np.min(margins)),
+        "collision": bool(np.min(margins) <= 0.0),
+        "max_final_distance_error_m": None,
+        "max_final_volume_error_m3": None,
+        "volume_signs_ok": None,
+        "estimate_errors": {
+            str(tr.agent): estimate_errors(tr) for tr in run.truth if tr is not None
+        },
+    }
+    if run.window is not None:
+        sel = (tt >= run.window[0]) & (tt <= run.window[1])
+        if sel.any():
+            fm = formation_metrics(tt[sel], tq[sel], g, distance_tol, volume_tol)
+            out["max_final_distance_error_m"] = fm.max_final_distance_error_m
+            out["max_final_volume_error_m3"] = fm.max_final_volume_error_m3
+            out["volume_signs_ok"] = fm.volume_signs_ok
+    return out
 
 
 def build_report(
@@ -423,7 +585,10 @@ def build_report(
         sel = (run.t >= run.window[0]) & (run.t <= run.window[1])
         fm = formation_metrics(run.t[sel], run.q[sel], g, distance_tol, volume_tol)
     margins = pair_margins(run.q, g.collision_m) if len(run.t) else np.zeros(0)
-    min_margin = float(np.min(margins)) if margins.size else None
+    min_margin_est = float(np.min(margins)) if margins.size else None
+    truth = truth_figures(run, distance_tol, volume_tol)
+    source = "truth" if truth is not None else "estimate"
+    min_margin = truth["min_margin_m"] if truth is not None else min_margin_est
     agents = {str(log.agent): agent_figures(log) for log in run.logs}
     landed = bool(run.logs) and all(log.last_phase() == LANDED_PHASE for log in run.logs)
     codes = exit_codes or {}
@@ -433,7 +598,7 @@ def build_report(
 
     reason = failure_reason
     if reason is None:
-        reason = _first_failure(run, codes, fm, collision, landed, min_margin)
+        reason = _first_failure(run, codes, fm, collision, landed, min_margin, source)
     success = reason is None
     report: dict[str, Any] = {
         "mission": mission,
@@ -449,12 +614,15 @@ def build_report(
         "volume_signs_ok": fm.volume_signs_ok,
         "min_margin_m": min_margin,
         "collision": collision,
+        "margin_source": source,
+        "min_margin_estimate_m": min_margin_est,
         "landed_disarmed": landed,
         "formation_duration_s": fm.formation_duration_s,
         "distance_tolerance": distance_tol,
         "volume_tolerance": volume_tol,
         "flight_duration_s": float(run.t[-1] - run.t[0]) if len(run.t) else None,
         "per_agent": agents,
+        "truth": truth,
     }
     if extra:
         report.update(extra)
@@ -468,6 +636,7 @@ def _first_failure(
     collision: bool,
     landed: bool,
     min_margin: float | None,
+    margin_source: str = "estimate",
 ) -> str | None:
     """The first reason (one line) why the run is not a success, or None."""
     for log in run.logs:
@@ -483,7 +652,7 @@ def _first_failure(
         never = [log.agent for log in run.logs if log.formation_span() is None]
         return f"agents {never} never reached the formation phase"
     if collision:
-        return f"collision: smallest pair margin {min_margin:.3f} m <= 0"
+        return f"collision: smallest pair margin {min_margin:.3f} m <= 0 ({margin_source})"
     if not fm.converged:
         return (
             "formation did not converge: final max distance error "
@@ -597,7 +766,11 @@ def plot_report(run: RunData, out_dir: Path, title: str = "") -> list[Path]:
     margins = pair_margins(run.q, g.collision_m)
     fig, ax = plt.subplots(figsize=(8, 4.5))
     shade(ax)
-    ax.plot(tt, margins, lw=1)
+    if run.has_truth:
+        assert run.truth_t is not None and run.truth_q is not None
+        ax.plot(run.truth_t - t0, pair_margins(run.truth_q, g.collision_m), lw=1,
+                label="truth (emulator)")
+    ax.plot(tt, margins, lw=1, label="estimate (companions' logs)" if run.has_truth else None)
     ax.axhline(0.0, color="r", lw=0.8, label="contact (r_ij = c_ij)")
     ax.set_xlabel("time from formation start (s)")
     ax.set_ylabel("min over pairs of r_ij - c_ij (m)")

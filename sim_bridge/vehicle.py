@@ -2,7 +2,11 @@
 
 :class:`EmulatedVehicle` wires the physics (:class:`sim_bridge.airframe.Airframe`, local ENU
 from home), the mode machine (:class:`sim_bridge.autopilot.Autopilot`, local NED) and the
-endpoint (:class:`sim_bridge.endpoint.Endpoint`). :class:`RealTimeLoop` steps any number of
+endpoint (:class:`sim_bridge.endpoint.Endpoint`). Between them sits the state estimate
+(:mod:`flightmodel.estimate`): the autopilot's loops and every position/velocity the endpoint
+reports see truth + the estimate error, as on a real autopilot (its loops act on its EKF), so
+with an error model on the true vehicle wanders in hover; the truth goes to the optional truth
+log (:mod:`sim_bridge.truth`). :class:`RealTimeLoop` steps any number of
 vehicles on one fixed tick (250 Hz by default) against the wall clock, waiting on their
 sockets between ticks so commands are handled as they arrive.
 
@@ -22,16 +26,20 @@ import selectors
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from flightmodel.estimate import EstimateBatch, derive_seed, estimate_params
 from sim_bridge.airframe import Airframe
 from sim_bridge.autopilot import Autopilot, VehicleState
 from sim_bridge.endpoint import GCS_TARGET_DEFAULT, Endpoint, Kinematics
 from sim_bridge.params import ParamTable
+from sim_bridge.truth import TruthLog
 
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL default home (lat deg, lon deg, m AMSL)
 TICK_HZ = 250.0
+ESTIMATE_HZ = 50.0  # the estimate error advances at this rate (as in the flight-model simulator)
 
 
 class EmulatedVehicle:
@@ -47,18 +55,40 @@ class EmulatedVehicle:
         api_target_port: int | None = None,
         api_bind_port: int | None = None,
         gcs_bind_port: int | None = None,
+        estimate: str = "auto",
+        seed: int = 0,
+        truth_log: str | Path | None = None,
     ) -> None:
-        """Create and bind the vehicle (raises OSError when a port is taken, ValueError on
-        bad arguments)."""
+        """Create and bind the vehicle (raises OSError when a port is taken or the truth log
+        cannot be opened, ValueError on bad arguments).
+
+        ``estimate``: the estimate-error model (:func:`flightmodel.estimate.estimate_params`;
+        ``auto`` = none with the ideal response, the flavour's EKF otherwise); its noise key
+        is ``derive_seed(seed, instance)``. ``truth_log``: JSON-lines ground-truth file."""
         if instance < 0:
             raise ValueError("instance must be >= 0")
         self.instance = instance
         self.sysid = instance + 1
+        self.estimate_params = estimate_params(estimate, autopilot, response)
+        self.estimator = EstimateBatch(self.estimate_params, (),
+                                       keys=derive_seed(seed, instance))
+        self._est_dt = 1.0 / ESTIMATE_HZ
+        self._next_est_s = self._est_dt
         self.params = ParamTable.for_autopilot(autopilot, self.sysid)
         self.airframe = Airframe(response=response)
         self.autopilot = Autopilot(autopilot, self.params, home_alt_amsl_m=home[2])
         self.endpoint = Endpoint(instance, self.autopilot, self.params, home, gcs_port,
                                  api_target_port, api_bind_port, gcs_bind_port)
+        self.truth: TruthLog | None = None
+        if truth_log is not None:
+            try:
+                self.truth = TruthLog(truth_log, {
+                    "instance": instance, "sysid": self.sysid, "autopilot": autopilot,
+                    "response": response, "estimate": self.estimate_params.name,
+                    "seed": int(seed), "home": [float(h) for h in home]})
+            except OSError:
+                self.endpoint.close()
+                raise
         self._weight_n = self.airframe.params.weight_n
         self.now_s = 0.0
 
@@ -67,41 +97,70 @@ class EmulatedVehicle:
         """The endpoint's sockets (to wait on)."""
         return self.endpoint.sockets
 
+    def true_enu(self) -> tuple[np.ndarray, np.ndarray]:
+        """True (position, velocity) ENU m, m/s from home."""
+        st = self.airframe.state
+        return np.array(st[0:3]), np.array(st[3:6])
+
+    def estimate_enu(self) -> tuple[np.ndarray, np.ndarray]:
+        """The autopilot's estimate (position, velocity) ENU m, m/s from home: truth + error."""
+        st = self.airframe.state
+        if not self.estimate_params.enabled:
+            return np.array(st[0:3]), np.array(st[3:6])
+        est = self.estimator
+        return np.array(st[0:3]) + est.pos_err_m, np.array(st[3:6]) + est.vel_err_mps
+
     def state_ned(self) -> VehicleState:
-        """The airframe's state as the autopilot sees it (local NED from home)."""
+        """The vehicle's state as the autopilot sees it (its estimate, local NED from home;
+        attitude and on-ground contact are the truth)."""
         af = self.airframe
-        x, y, z, vx, vy, vz = af.state[0:6]
+        (x, y, z), (vx, vy, vz) = self.estimate_enu()
         att = af.attitude_ned()
         return VehicleState(np.array([y, x, -z]), np.array([vy, vx, -vz]), att[2],
                             af.on_ground, att)
 
     def kinematics(self) -> Kinematics:
-        """Telemetry snapshot for the endpoint (NED, FRD)."""
+        """Telemetry snapshot for the endpoint (NED, FRD): position and velocity are the
+        estimate."""
         af = self.airframe
-        x, y, z, vx, vy, vz = af.state[0:6]
+        if self.estimate_params.enabled:
+            (x, y, z), (vx, vy, vz) = (a.tolist() for a in self.estimate_enu())
+        else:
+            x, y, z, vx, vy, vz = af.state[0:6]
         throttle = int(min(100.0, 50.0 * af.thrust_n / self._weight_n))
         return Kinematics((y, x, -z), (vy, vx, -vz), af.attitude_ned(), af.quaternion_ned(),
                           af.angular_velocity_frd(), throttle)
 
     def tick(self, now_s: float, dt_s: float) -> None:
-        """Run the autopilot at ``now_s`` and integrate the airframe over ``dt_s`` seconds."""
+        """Run the autopilot at ``now_s`` and integrate the airframe over ``dt_s`` seconds
+        (the estimate error advances every 1 / ESTIMATE_HZ of vehicle time)."""
         self.now_s = now_s
+        if self.estimate_params.enabled:
+            while now_s >= self._next_est_s:
+                self.estimator.advance(self._est_dt)
+                self._next_est_s += self._est_dt
+                if now_s - self._next_est_s > 1.0:  # clock skipped ahead: resynchronise
+                    self._next_est_s = now_s
         out = self.autopilot.update(now_s, self.state_ned())
         a = out.accel_ned_mps2
         self.airframe.step(dt_s, (a[1], a[0], -a[2]), 0.5 * math.pi - out.yaw_ned_rad,
                            out.motors_on, out.shaped)
 
     def service(self, now_s: float) -> None:
-        """Send the telemetry, heartbeats and events due at ``now_s``."""
+        """Send the telemetry, heartbeats and events due at ``now_s``; log the truth."""
         self.endpoint.service(now_s, self.kinematics)
+        if self.truth is not None and self.truth.due(now_s):
+            self.truth.write(now_s, *self.true_enu(), *self.estimate_enu())
 
     def receive(self, sock, now_s: float) -> None:
         """Handle the datagrams waiting on ``sock``."""
         self.endpoint.receive(sock, now_s)
 
     def close(self) -> None:
-        """Close the sockets."""
+        """Close the sockets and the truth log."""
         self.endpoint.close()
+        if self.truth is not None:
+            self.truth.close()
 
 
 @dataclass

@@ -35,6 +35,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="emulated vehicle response (default: the mission's [vehicle] response)",
     )  # fmt: skip
     p.add_argument(
+        "--estimate", choices=("auto", "none", "px4_ekf2", "ardupilot_ekf3"), default=None,
+        help="emulated state-estimate errors (default: the mission's [vehicle] estimate, auto: "
+        "none with the ideal response, the flavour's EKF with any other)",
+    )  # fmt: skip
+    p.add_argument(
+        "--seed", type=int, default=None, metavar="N",
+        help="seed of the estimate errors, 0..999999 (default: the mission's [vehicle] seed); "
+        "each vehicle's noise is derived from it and its instance",
+    )  # fmt: skip
+    p.add_argument(
         "--timeout", type=float, default=None, metavar="S",
         help="bound on the whole run in seconds (default: the mission's phase timeouts, "
         "formation duration and hold, plus 30 s)",
@@ -83,6 +93,8 @@ def run(args: argparse.Namespace) -> int:
         out_dir=args.out,
         autopilot=args.autopilot,
         response=args.response,
+        estimate=args.estimate,
+        seed=args.seed,
         timeout_s=args.timeout,
         instance_base=args.instance_base,
         zenoh_base_port=args.zenoh_base_port,

@@ -58,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
         k: old[k]
         for k in (
             "response",
+            "estimate",
+            "seed",
             "wall_time_s",
             "timeout_s",
             "instance_base",

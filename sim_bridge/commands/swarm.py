@@ -11,6 +11,7 @@ from sim_bridge.commands.vehicle import (
     check_ports,
     open_vehicles,
     run_loop,
+    truth_log_paths,
     vehicle_options,
 )
 
@@ -26,6 +27,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="first instance number (default 0): vehicle k is instance B+k")
     p.add_argument("--homes", default=None, metavar="LAT,LON,ALT;...",
                    help="one home per vehicle, ';'-separated (default: --home for all)")
+    p.add_argument("--truth-log", default=None, metavar="PATH;...",
+                   help="ground-truth JSON-lines files: one per vehicle (';'-separated), or one "
+                   "path containing {instance}")
     add_vehicle_options(p)
     p.set_defaults(func=run)
 
@@ -54,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
                 raise UserError(f"--homes: vehicle {k}: {exc}; give LAT,LON,ALT") from None
     instances = list(range(base, base + n))
     check_ports(instances, opts["gcs_port"])
-    vehicles = open_vehicles(instances, opts, homes)
+    truths = truth_log_paths(args.truth_log, instances)
+    vehicles = open_vehicles(instances, opts, homes, truths)
     label = (f"swarm: {n} {opts['autopilot']} vehicles, instances {base}..{base + n - 1} "
              f"(sysid {base + 1}..{base + n}), api 127.0.0.1:{14580 + base}+k -> "
              f"127.0.0.1:{14540 + base}+k")

@@ -18,6 +18,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_vehicle_options(p)
     p.add_argument("--instance", default=None, metavar="I",
                    help="instance I >= 0: sysid I+1, binds 127.0.0.1:14580+I, sends to 14540+I")
+    p.add_argument("--truth-log", default=None, metavar="PATH",
+                   help="write the ground truth (and the estimate) as JSON lines at 20 Hz")
     p.set_defaults(func=run)
 
 
@@ -33,6 +35,12 @@ def add_vehicle_options(p: argparse.ArgumentParser) -> None:
                    help="GCS link target port on 127.0.0.1 (default 14550; 0 = no GCS link)")
     p.add_argument("--tick-hz", default="250", metavar="HZ",
                    help="autopilot/physics tick rate (default 250)")
+    p.add_argument("--estimate", default="auto", metavar="auto|none|px4_ekf2|ardupilot_ekf3",
+                   help="state-estimate error model (default auto: none with the ideal "
+                   "response, the flavour's EKF with any other)")
+    p.add_argument("--seed", default="0", metavar="N",
+                   help="seed of the estimate errors (default 0; each vehicle's noise is "
+                   "derived from it and its instance)")
 
 
 def _int(value: str | None, option: str, lo: int, hi: int, fix: str) -> int:
@@ -67,8 +75,14 @@ def vehicle_options(args: argparse.Namespace) -> dict:
         raise UserError(f"--tick-hz: {args.tick_hz!r} is not a number; e.g. 250") from None
     if not 50.0 <= tick <= 2000.0:
         raise UserError(f"--tick-hz: {tick:g} out of range [50, 2000]; e.g. 250")
+    from flightmodel.estimate import ESTIMATES
+
+    if args.estimate not in ESTIMATES:
+        raise UserError(f"--estimate: {args.estimate!r} unknown; use one of "
+                        f"{', '.join(ESTIMATES)}")
+    seed = _int(args.seed, "--seed", 0, 999999, "give an integer 0..999999")
     return {"autopilot": args.autopilot, "home": home, "response": args.response,
-            "gcs_port": gcs, "tick_hz": tick}
+            "gcs_port": gcs, "tick_hz": tick, "estimate": args.estimate, "seed": seed}
 
 
 def check_ports(instances: list[int], gcs_port: int) -> None:
@@ -95,19 +109,46 @@ class StopFlag:
         return self.stop
 
 
-def open_vehicles(instances: list[int], opts: dict, homes: list | None = None) -> list:
-    """Create the vehicles, closing those already made if one fails (UserError, exit 1)."""
+def truth_log_paths(value: str | None, instances: list[int]) -> list[str] | None:
+    """``--truth-log``: one path per vehicle (``;``-separated), or one path containing
+    ``{instance}`` (one file per instance); a single plain path for a single vehicle."""
+    if value is None:
+        return None
+    if "{instance}" in value:
+        return [value.replace("{instance}", str(i)) for i in instances]
+    items = [v.strip() for v in value.split(";") if v.strip()]
+    if len(items) != len(instances):
+        raise UserError(f"--truth-log: {len(items)} paths for {len(instances)} vehicles; give "
+                        "one per vehicle (';'-separated) or a path with {instance}")
+    return items
+
+
+def open_vehicles(instances: list[int], opts: dict, homes: list | None = None,
+                  truth_logs: list[str] | None = None) -> list:
+    """Create the vehicles, closing those already made if one fails (UserError: exit 1 on a
+    taken port, 2 on a truth log that cannot be written)."""
     from sim_bridge.vehicle import EmulatedVehicle
 
     made = []
+    i = instances[0] if instances else 0
     try:
         for k, i in enumerate(instances):
             home = homes[k] if homes else opts["home"]
-            made.append(EmulatedVehicle(i, opts["autopilot"], home, opts["response"],
-                                        opts["gcs_port"]))
-    except OSError as exc:
+            truth = truth_logs[k] if truth_logs else None
+            try:
+                made.append(EmulatedVehicle(i, opts["autopilot"], home, opts["response"],
+                                            opts["gcs_port"], estimate=opts["estimate"],
+                                            seed=opts["seed"], truth_log=truth))
+            except OSError as exc:
+                if truth is not None and exc.filename is not None:
+                    raise UserError(f"--truth-log: {truth}: cannot write ({exc.strerror}); "
+                                    "give a path in an existing, writable directory") from None
+                raise
+    except (OSError, UserError) as exc:
         for v in made:
             v.close()
+        if isinstance(exc, UserError):
+            raise
         raise UserError(f"instance {i}: cannot bind its UDP ports ({exc.strerror}); "
                         "another vehicle or PX4 SITL is using them: stop it or pick another "
                         "--instance", exit_code=1) from None
@@ -140,11 +181,12 @@ def run(args: argparse.Namespace) -> int:
     inst = _int(args.instance, "--instance", 0, 254, "instance I gives sysid I+1 (0..254)")
     opts = vehicle_options(args)
     check_ports([inst], opts["gcs_port"])
-    vehicles = open_vehicles([inst], opts)
+    vehicles = open_vehicles([inst], opts, truth_logs=truth_log_paths(args.truth_log, [inst]))
     gcs = (f"gcs 127.0.0.1:{18570 + inst} -> 127.0.0.1:{opts['gcs_port']}"
            if opts["gcs_port"] else "gcs off")
     label = (f"vehicle: instance {inst} sysid {inst + 1} {opts['autopilot']} "
-             f"{opts['response']}: api 127.0.0.1:{14580 + inst} -> 127.0.0.1:{14540 + inst}, "
+             f"{opts['response']} estimate {opts['estimate']}: "
+             f"api 127.0.0.1:{14580 + inst} -> 127.0.0.1:{14540 + inst}, "
              f"{gcs}, home {opts['home'][0]:.7f},{opts['home'][1]:.7f},{opts['home'][2]:.1f}")
     sys.stdout.flush()
     return run_loop(vehicles, opts, label, f"vehicle: instance {inst}")
