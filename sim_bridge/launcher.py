@@ -805,6 +805,11 @@ def summary_lines(report: dict[str, Any], out_dir: Path, plots: list[Path]) -> l
             else ("ok" if report["volume_signs_ok"] else "WRONG")
         ),
         f"smallest pair margin r-c {f(report['min_margin_m'], '.3f', 'm')}"
+        + (
+            f" (truth; estimate {f(report.get('min_margin_estimate_m'), '.3f', 'm')})"
+            if report.get("margin_source") == "truth"
+            else ""
+        )
         + ("  COLLISION" if report.get("collision") else "")
         + f"; landed and disarmed: {'yes' if report['landed_disarmed'] else 'no'}",
     ]
