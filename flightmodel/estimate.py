@@ -151,6 +151,8 @@ _U64 = np.uint64
 _GOLDEN = _U64(0x9E3779B97F4A7C15)
 _INIT_COUNTER = 1 << 62  # counters of the initial draws (steps count from 0 upwards)
 _HASHES_PER_STEP = 6  # 6 x 64 bits -> 12 normals: 4 per axis (x_v, x_p, white v, white p)
+_BLOCK_MAX_STEPS = 50  # steps of noise drawn at once (1 s at 50 Hz) ...
+_BLOCK_VALUES = 2048  # ... while (steps x batch elements) stays below this
 
 
 def _splitmix64(x: np.ndarray) -> np.ndarray:
@@ -170,17 +172,25 @@ def derive_seed(seed: int, index: int | np.ndarray) -> np.ndarray:
     return out.reshape(np.shape(index))
 
 
-def _normals(keys: np.ndarray, counter: int, count: int) -> np.ndarray:
-    """``count`` (even) standard normals per key for ``counter``: shape keys.shape + (count,)."""
+def _normals_block(keys: np.ndarray, counter: int, steps: int, count: int) -> np.ndarray:
+    """``count`` (even, <= 16) standard normals per key for each of the counters
+    ``counter .. counter + steps - 1``: shape (steps, *keys.shape, count). The numbers of one
+    (key, counter) do not depend on ``steps`` nor on the other keys."""
     nh = count // 2
-    ctr = np.arange(nh, dtype=np.uint64) + _U64((counter * 8) & 0xFFFFFFFFFFFFFFFF)
-    h = _splitmix64(keys.reshape(-1, 1) ^ _splitmix64(ctr)[None, :])
+    ctr = ((np.arange(steps, dtype=np.uint64)[:, None] + _U64(counter)) * _U64(8)
+           + np.arange(nh, dtype=np.uint64)[None, :])  # (steps, nh)
+    h = _splitmix64(keys.reshape(-1, 1, 1) ^ _splitmix64(ctr)[None, :, :])  # (n, steps, nh)
     u1 = ((h >> _U64(32)).astype(np.float64) + 0.5) * (1.0 / 4294967296.0)
     u2 = ((h & _U64(0xFFFFFFFF)).astype(np.float64) + 0.5) * (1.0 / 4294967296.0)
     r = np.sqrt(-2.0 * np.log(u1))
     ang = (2.0 * math.pi) * u2
-    out = np.concatenate([r * np.cos(ang), r * np.sin(ang)], axis=-1)
-    return out.reshape(*keys.shape, count)
+    out = np.concatenate([r * np.cos(ang), r * np.sin(ang)], axis=-1)  # (n, steps, count)
+    return np.moveaxis(out, 1, 0).reshape(steps, *keys.shape, count)
+
+
+def _normals(keys: np.ndarray, counter: int, count: int) -> np.ndarray:
+    """``count`` (even) standard normals per key for ``counter``: shape keys.shape + (count,)."""
+    return _normals_block(keys, counter, 1, count)[0]
 
 
 # ------------------------------------------------------------------ discretisation
@@ -263,6 +273,11 @@ class EstimateBatch:
             keys = derive_seed(int(seed), np.arange(n)).reshape(self.shape)
         self.keys = keys
         self.steps = 0
+        # noise is drawn for several steps at once (same numbers as one by one: counter-based),
+        # which makes small batches (one emulated vehicle) several times cheaper
+        self._block_steps = max(1, min(_BLOCK_MAX_STEPS, _BLOCK_VALUES // max(1, keys.size)))
+        self._block: np.ndarray | None = None
+        self._block_start = 0
         self._cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         full = (*self.shape, 3)
         self.pos_err_m = np.zeros(full)
@@ -308,7 +323,12 @@ class EstimateBatch:
         if not dt_s > 0.0:
             raise ValueError(f"dt_s must be > 0, got {dt_s!r}")
         phi, lq = self._discrete(float(dt_s))
-        n = _normals(self.keys, self.steps, 2 * _HASHES_PER_STEP)
+        k = self.steps - self._block_start
+        if self._block is None or k >= len(self._block):
+            self._block = _normals_block(self.keys, self.steps, self._block_steps,
+                                         2 * _HASHES_PER_STEP)
+            self._block_start, k = self.steps, 0
+        n = self._block[k]
         self.steps += 1
         n1, n2 = n[..., 0:3], n[..., 3:6]
         xv, xp, sv = self._xv, self._xp, self._sv

@@ -150,14 +150,16 @@ def test_vectorised_equals_per_element_runs():
             pe1, ve1 = run_errors(PX4_EKF2, (), 0, 3.0, keys=keys[r, a])
             np.testing.assert_array_equal(pe1, pe[:, r, a])
             np.testing.assert_array_equal(ve1, ve[:, r, a])
-    # a single vehicle seeded derive_seed(seed, k) is element k of a (n,) batch
-    one = EstimateBatch(PX4_EKF2, (), keys=derive_seed(9, 5))
-    batch = EstimateBatch(PX4_EKF2, (12,), 9)
-    for _ in range(10):
-        p1, v1 = one.step(np.zeros(3), np.ones(3), DT)
-        pb, vb = batch.step(np.zeros((12, 3)), np.ones((12, 3)), DT)
-        np.testing.assert_array_equal(p1, pb[5])
-        np.testing.assert_array_equal(v1, vb[5])
+    # a single vehicle seeded derive_seed(seed, k) is element k of a (n,) batch, also of a
+    # batch large enough to draw its noise one step at a time (the single one draws blocks)
+    for n in (12, 2500):
+        one = EstimateBatch(PX4_EKF2, (), keys=derive_seed(9, 5))
+        batch = EstimateBatch(PX4_EKF2, (n,), 9)
+        for _ in range(60):
+            p1, v1 = one.step(np.zeros(3), np.ones(3), DT)
+            pb, vb = batch.step(np.zeros((n, 3)), np.ones((n, 3)), DT)
+            np.testing.assert_array_equal(p1, pb[5])
+            np.testing.assert_array_equal(v1, vb[5])
 
 
 def test_none_is_exact():
