@@ -232,7 +232,8 @@ def test_mavsdk_full_flight_follows_the_double_integrator(spawn) -> None:
 @pytest.mark.slow
 def test_mavsdk_response_realistic_probe_matches_px4(spawn) -> None:
     """+1 m/s^2 north 3 s from hover then -1 m/s^2 3 s: PX4 SITL reached 1.20 m/s (MAVLINK.md)."""
-    start_vehicle(spawn, 1, "--response", "realistic")
+    # the probe measures the response model, so the estimate errors are off (truth telemetry)
+    start_vehicle(spawn, 1, "--response", "realistic", "--estimate", "none")
     c = Mavsdk(1)
     try:
         c.takeoff_to_hold()
