@@ -14,8 +14,10 @@ Layers (kept apart so the maths is testable on synthetic logs):
   agent has a truth log, the collision flag and ``min_margin_m`` (physical safety) come from the
   truth (``margin_source = "truth"``), the estimate-based margin stays in
   ``min_margin_estimate_m``, and ``truth`` holds the final formation errors from the truth and
-  each vehicle's estimate errors. Convergence is judged on the estimate (what the companions
-  fly on). Without truth logs, ``margin_source = "estimate"`` and ``truth`` is null.
+  each vehicle's estimate errors. The truth margin covers the whole time every emulator ran
+  (their logs start before the companions' and end after them, so the last descents of a
+  landing count). Convergence is judged on the estimate (what the companions fly on). Without
+  truth logs, ``margin_source = "estimate"`` and ``truth`` is null.
 - **Assembly**: :func:`build_report` turns the logs of a run directory plus the mission's
   geometry into the ``report.json`` dictionary; :func:`write_report` writes it.
 - **Plots** (matplotlib, Agg backend): :func:`plot_report`.
