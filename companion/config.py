@@ -127,7 +127,8 @@ class PhasesSection(_Section):
     takeoff_alt_m: float = Field(0.0, ge=0.0, le=10000.0)
     start_tolerance_m: float = Field(0.3, gt=0.0, le=10.0)
     connect_timeout_s: float = Field(30.0, gt=0.0, le=3600.0)
-    healthy_timeout_s: float = Field(30.0, gt=0.0, le=3600.0)
+    # 60 s: a real ArduCopter started with its companion needs ~41 s for its EKF3 position
+    healthy_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
     takeoff_timeout_s: float = Field(30.0, gt=0.0, le=3600.0)
     barrier_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
     hold_s: float = Field(5.0, ge=0.0, le=3600.0)
@@ -182,6 +183,9 @@ class TransportSection(_Section):
 class VehicleSection(_Section):
     autopilot: Literal["px4", "ardupilot"] = "px4"
     response: Literal["ideal", "realistic"] = "ideal"
+    # emulator start-up/switch timing: "real" like the real autopilot, "fast" healthy at once,
+    # "auto" = fast for the ideal response, real for any other (sim-bridge fly --timing)
+    timing: Literal["auto", "real", "fast"] = "auto"
 
 
 class AgentConfig(_Section):

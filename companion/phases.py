@@ -76,7 +76,7 @@ class PhaseTimeouts:
     """Timeouts in seconds (from the mission's [phases] and [mission] sections)."""
 
     connect_s: float = 30.0
-    healthy_s: float = 30.0
+    healthy_s: float = 60.0  # ArduCopter's EKF3 has a position ~41 s after boot
     takeoff_s: float = 30.0
     barrier_s: float = 60.0
     formation_s: float = 60.0  # mission.duration_s

@@ -18,6 +18,16 @@ GUID_TIMEOUT are zeroed (the vehicle stops and hovers, still GUIDED); LAND disar
 DISARM_DELAY auto-disarm on the ground. Without RC, the pilot modes (STABILIZE, ALT_HOLD,
 POSHOLD, LOITER, BRAKE) hold position when airborne.
 
+Timing (``timing``): "fast" (the default here) is instantly healthy and switches everything at
+once. "real" behaves like the real autopilots in time (REAL_SITL.md section 2), from mechanisms:
+an estimator warm-up (:class:`Warmup`: PX4's heading estimate settles after ~4 s, ArduCopter's
+EKF3 is armable after ~23 s and has a position after ~41 s, each stage announced as ArduPilot
+does), take-offs that spool up and ramp (PX4 COM_SPOOLUP_TIME, MPC_TKO_RAMP_T from a zero-thrust
+velocity, MPC_TKO_SPEED; ArduCopter MOT_SPOOL_TIME, TKOFF_SLEW_TIME, WPNAV_ACCEL_Z, WPNAV_SPEED_UP
+with a square-root approach), PX4's landing speed profile (MPC_LAND_ALT1/2/3, MPC_LAND_SPEED,
+MPC_LAND_CRWL), land detectors (PX4 LNDMC_TRIG_TIME: ground contact, maybe landed, landed;
+ArduCopter 1 s) and spool-down before ArduCopter's LAND disarm.
+
 All position/velocity loops are cascaded: position error -> P (limited speed) -> velocity error
 -> P plus feed-forward (limited acceleration), PX4 MPC_* gains by default; their output is an
 acceleration for the same linearization that tracks offboard acceleration setpoints.
@@ -74,6 +84,7 @@ AP_MODES: dict[str, int] = {
 }
 AP_MODE_BY_NUMBER = {v: k for k, v in AP_MODES.items()}
 _HOLDING_MODES = {"HOLD", "STABILIZE", "ALT_HOLD", "LOITER", "POSHOLD", "BRAKE"}
+_AP_LAND_DETECTOR_TRIGGER_S = 1.0  # ArduCopter LAND_DETECTOR_TRIGGER_SEC (a constant)
 _IDLE_DOWN_ACCEL_MPS2 = 3.0  # NED z, commanded while idling on the ground: thrust < weight
 
 
@@ -187,17 +198,139 @@ class _Guidance:
     yaw: float = 0.0
 
 
+TIMINGS = ("real", "fast")
+# EKF_STATUS_REPORT flags (ArduPilot EKF_STATUS_FLAGS)
+EKF_ATTITUDE, EKF_VELOCITY_HORIZ, EKF_VELOCITY_VERT = 1, 2, 4
+EKF_POS_HORIZ_REL, EKF_POS_HORIZ_ABS, EKF_POS_VERT_ABS = 8, 16, 32
+EKF_CONST_POS_MODE, EKF_PRED_POS_HORIZ_REL, EKF_PRED_POS_HORIZ_ABS = 128, 256, 512
+_EKF_ALIGNED = EKF_ATTITUDE | EKF_VELOCITY_HORIZ | EKF_VELOCITY_VERT | EKF_POS_VERT_ABS
+_EKF_POSITION = (EKF_POS_HORIZ_REL | EKF_POS_HORIZ_ABS | EKF_PRED_POS_HORIZ_REL
+                 | EKF_PRED_POS_HORIZ_ABS)
+
+
+@dataclass(frozen=True)
+class WarmupStage:
+    """One step of the estimator start-up: seconds after boot, what it makes true, its texts."""
+
+    at_s: float
+    aligned: bool = False  # attitude and velocity estimate (ArduPilot: EKF tilt/yaw aligned)
+    gps: bool = False  # a GPS 3D fix (SYS_STATUS GPS present/health on ArduPilot)
+    armable: bool = False  # pre-arm checks pass (SYS_STATUS PREARM_CHECK)
+    position: bool = False  # the estimator navigates on a horizontal position
+    texts: tuple[str, ...] = ()
+
+
+# PX4 SIH (measured healthy 4-6 s after start): EKF2 aligns at once, but the pre-flight checks
+# fail ("heading estimate not stable") until the yaw variance has settled, ~4 s; PX4 reports
+# GPS and PREARM health together then. It sends no STATUSTEXT (events protocol).
+PX4_WARMUP = (
+    WarmupStage(0.0),
+    WarmupStage(4.0, aligned=True, gps=True, armable=True, position=True),
+)
+# ArduCopter SITL (measured armable at 23 s, position ok at 41 s): the boot banner, EKF3 on two
+# IMU cores initialising, tilt and yaw alignment, the GPS detected and fixed, pre-arm checks
+# passing, then the EKF origin set and GPS fused (position), each announced by STATUSTEXT.
+AP_WARMUP = (
+    WarmupStage(0.0, texts=("ArduCopter V4.7.0-dev (90700977)", "Frame: QUAD/PLUS",
+                            "RCOut: PWM:1-12", "Barometer 1 calibration complete",
+                            "Init ArduCopter")),
+    WarmupStage(1.0, texts=("EKF3 IMU0 initialised", "EKF3 IMU1 initialised",
+                            "AHRS: EKF3 active")),
+    WarmupStage(2.0, aligned=True, texts=("EKF3 IMU0 tilt alignment complete",
+                                          "EKF3 IMU1 tilt alignment complete")),
+    WarmupStage(2.5, aligned=True, texts=("EKF3 IMU0 MAG0 initial yaw alignment complete",
+                                          "EKF3 IMU1 MAG0 initial yaw alignment complete")),
+    WarmupStage(4.0, aligned=True, gps=True,
+                texts=("GPS 1: detected u-blox at 230400 baud",)),
+    WarmupStage(22.5, aligned=True, gps=True, armable=True,
+                texts=("Field Elevation Set: 488m",)),
+    WarmupStage(40.5, aligned=True, gps=True, armable=True, position=True,
+                texts=("EKF3 IMU0 origin set", "EKF3 IMU1 origin set",
+                       "EKF3 IMU0 is using GPS", "EKF3 IMU1 is using GPS")),
+)
+_READY_STAGE = WarmupStage(0.0, aligned=True, gps=True, armable=True, position=True)
+
+
+class Warmup:
+    """Estimator start-up state machine: which health facts hold at a time after boot.
+
+    ``stages`` are ordered by time; the state is the last stage reached. "fast" timing uses a
+    single stage that is ready at 0 s. Pure: :meth:`advance` takes the time, returns the texts.
+    """
+
+    def __init__(self, stages: tuple[WarmupStage, ...]) -> None:
+        self.stages = stages
+        self._next = 0
+        self.state = WarmupStage(0.0)
+        self.ready_at_s = max(st.at_s for st in stages if st.position)
+
+    def advance(self, t_since_boot_s: float) -> list[str]:
+        """Reach every stage due by ``t_since_boot_s``; the STATUSTEXTs they announce."""
+        texts: list[str] = []
+        while self._next < len(self.stages) and self.stages[self._next].at_s <= t_since_boot_s:
+            self.state = self.stages[self._next]
+            texts.extend(self.state.texts)
+            self._next += 1
+        return texts
+
+    def ekf_flags(self) -> int:
+        """EKF_STATUS_REPORT flags for the current state (ArduPilot semantics)."""
+        st = self.state
+        if not st.aligned:
+            return 0
+        return _EKF_ALIGNED | (_EKF_POSITION if st.position else EKF_CONST_POS_MODE)
+
+
+def warmup_for(flavour: str, timing: str) -> Warmup:
+    """The :class:`Warmup` of ``flavour`` ("px4" | "ardupilot") with ``timing``."""
+    if timing == "fast":
+        return Warmup((_READY_STAGE,))
+    return Warmup(PX4_WARMUP if flavour == "px4" else AP_WARMUP)
+
+
+def _braking_speed(jerk: float, accel: float, dist_m: float) -> float:
+    """Largest speed (m/s) from which a jerk- and acceleration-limited profile stops within
+    ``dist_m``: the positive root of v^2 + (4 a^2 / j) v - 2 a d = 0 (PX4's auto trajectory)."""
+    if dist_m <= 0.0:
+        return 0.0
+    b = 4.0 * accel * accel / jerk
+    return 0.5 * (-b + math.sqrt(b * b + 8.0 * accel * dist_m))
+
+
+def _sqrt_speed(err_m: float, kp: float, accel: float) -> float:
+    """ArduPilot's square-root controller: speed (m/s) towards a target ``err_m`` away."""
+    if err_m <= 0.0:
+        return 0.0
+    linear = accel / (kp * kp)
+    if err_m <= linear:
+        return kp * err_m
+    return math.sqrt(2.0 * accel * (err_m - 0.5 * linear))
+
+
 class Autopilot:
     """The mode machine. Feed it commands and setpoints; call :meth:`update` every tick.
 
     ``flavour`` is "px4" or "ardupilot"; ``params`` its :class:`ParamTable`;
-    ``home_alt_amsl_m`` converts PX4's AMSL takeoff altitude to a height above home.
+    ``home_alt_amsl_m`` converts PX4's AMSL takeoff altitude to a height above home;
+    ``timing`` is "fast" (instant start-up and switches) or "real" (see the module docstring).
     """
 
-    def __init__(self, flavour: str, params: ParamTable, home_alt_amsl_m: float = 0.0) -> None:
+    def __init__(self, flavour: str, params: ParamTable, home_alt_amsl_m: float = 0.0,
+                 timing: str = "fast") -> None:
         if flavour not in ("px4", "ardupilot"):
             raise ValueError(f"unknown autopilot flavour {flavour!r}")
+        if timing not in TIMINGS:
+            raise ValueError(f"unknown timing {timing!r}")
         self.flavour = flavour
+        self.timing = timing
+        self.real = timing == "real"
+        self.warmup = warmup_for(flavour, timing)
+        self.boot_s: float | None = None
+        self._takeoff_start_s = 0.0
+        self._takeoff_vz = 0.0  # ArduCopter take-off climb-rate target (NED, m/s)
+        self._contact_since_s: float | None = None  # land detector: on the ground since
+        self._land_complete_s: float | None = None
+        self._last_update_s: float | None = None
         self.params = params
         self.home_alt_amsl_m = float(home_alt_amsl_m)
         self.mode = "HOLD" if flavour == "px4" else "STABILIZE"
@@ -247,7 +380,7 @@ class Autopilot:
 
     def landed_state(self) -> int:
         """EXTENDED_SYS_STATE landed_state (MAV_LANDED_STATE)."""
-        if not self.armed or self._state.on_ground:
+        if not self.armed or self.landed():
             return LANDED_ON_GROUND
         if self.mode == "LAND" or (self.mode == "RTL" and self._rtl_stage == "land"):
             return LANDED_LANDING
@@ -258,6 +391,17 @@ class Autopilot:
     def mode_name(self) -> str:
         """Current mode name (PX4: HOLD/TAKEOFF/LAND/RTL/OFFBOARD; ArduCopter names)."""
         return self.mode
+
+    def health(self) -> WarmupStage:
+        """What the estimator and pre-arm checks report now (see :class:`Warmup`)."""
+        return self.warmup.state
+
+    def landed(self) -> bool:
+        """The land detector's verdict: on the ground (real timing: after its trigger time)."""
+        if not self.real:
+            return self._state.on_ground
+        return self._land_complete_s is not None or (
+            self._contact_since_s is not None and not self.taken_off)
 
     # ------------------------------------------------------------------ helpers
     def _p(self, name: str) -> float:
@@ -294,6 +438,10 @@ class Autopilot:
         """MAV_CMD_COMPONENT_ARM_DISARM param1=1 (``force`` = param2 21196)."""
         if self.armed:
             return Result(ACCEPTED)
+        if not self.warmup.state.armable and not force:
+            if self.flavour == "px4":
+                return self._refuse(DENIED, "Preflight Fail: heading estimate not stable")
+            return self._refuse(FAILED, "Arm: Accels inconsistent")
         if self.flavour == "px4":
             if self.mode in ("LAND", "RTL") and not force:
                 return self._refuse(DENIED, "Arming denied: flight mode prevents arming")
@@ -352,6 +500,7 @@ class Autopilot:
             self._set_mode("TAKEOFF", now_s)
             p = self._state.pos_ned_m
             self._takeoff_target = np.array([p[0], p[1], -alt])
+            self._takeoff_start_s = now_s
             self._say(SEV_INFO, f"Takeoff to {alt:.1f} m above home")
             return Result(ACCEPTED)
         if self.mode != "GUIDED":
@@ -365,6 +514,8 @@ class Autopilot:
         )
         p = self._state.pos_ned_m
         self._takeoff_target = np.array([p[0], p[1], -alt])
+        self._takeoff_start_s = now_s
+        self._takeoff_vz = 0.0
         self._guid.pos = self._takeoff_target.copy()
         self.setpoint = None  # a takeoff replaces any guided target
         self._changed = True
@@ -447,6 +598,8 @@ class Autopilot:
             return self._refuse(DENIED, "Reboot denied: vehicle armed")
         self.setpoint = None
         self.last_setpoint_s = -math.inf
+        self.warmup = warmup_for(self.flavour, self.timing)
+        self.boot_s = now_s
         self._set_mode("HOLD" if self.flavour == "px4" else "STABILIZE", now_s)
         return Result(ACCEPTED)
 
@@ -601,7 +754,9 @@ class Autopilot:
     def _land_output(self, xy_target: np.ndarray) -> np.ndarray:
         s = self._state
         height = -s.pos_ned_m[2]
-        if self.flavour == "px4":
+        if self.real:
+            speed = self._real_land_speed(height)
+        elif self.flavour == "px4":
             speed = self._p("MPC_LAND_SPEED") if height < 10.0 else self._p("MPC_Z_VEL_MAX_DN")
         else:
             speed = (self._p("LAND_SPEED") / 100.0 if height < 10.0
@@ -609,9 +764,84 @@ class Autopilot:
         target = np.array([xy_target[0], xy_target[1], np.nan])
         return self._pos_vel_loop(target, np.array([np.nan, np.nan, speed]), np.full(3, np.nan))
 
+    def _real_land_speed(self, height_m: float) -> float:
+        """Descent speed (m/s) at ``height_m`` above home in LAND, as the real autopilots do.
+
+        PX4: MPC_Z_VEL_MAX_DN above MPC_LAND_ALT1, slowing linearly to MPC_LAND_SPEED at
+        MPC_LAND_ALT2, MPC_LAND_CRWL below MPC_LAND_ALT3 (SIH has a distance sensor).
+        ArduCopter: WPNAV_SPEED_DN above LAND_ALT_LOW, LAND_SPEED below."""
+        if self.flavour == "px4":
+            v_hi, v_land = self._p("MPC_Z_VEL_MAX_DN"), self._p("MPC_LAND_SPEED")
+            alt1, alt2 = self._p("MPC_LAND_ALT1"), self._p("MPC_LAND_ALT2")
+            if height_m <= self._p("MPC_LAND_ALT3"):
+                return min(self._p("MPC_LAND_CRWL"), v_land)
+            if height_m <= alt2:
+                return v_land
+            if height_m >= alt1 or alt1 <= alt2:
+                return v_hi
+            return v_land + (v_hi - v_land) * (height_m - alt2) / (alt1 - alt2)
+        if height_m > self._p("LAND_ALT_LOW") / 100.0:
+            return self._p("WPNAV_SPEED_DN") / 100.0
+        return self._p("LAND_SPEED") / 100.0
+
+    def _climb_start_s(self, spool_s: float) -> float:
+        """When a take-off may start climbing: after the motors spun up since arming."""
+        return max(self.armed_at_s + spool_s, self._takeoff_start_s)
+
+    def _px4_takeoff_output(self, now_s: float, tgt: np.ndarray) -> Output:
+        """PX4 AUTO.TAKEOFF (real timing): COM_SPOOLUP_TIME at idle, then the vertical velocity
+        setpoint ramps over MPC_TKO_RAMP_T from the zero-thrust value g / MPC_Z_VEL_P_ACC
+        (down) to MPC_TKO_SPEED (up), never faster than the auto trajectory that brakes for the
+        target altitude (MPC_JERK_AUTO, MPC_ACC_UP_MAX)."""
+        start = self._climb_start_s(self._p("COM_SPOOLUP_TIME"))
+        if now_s < start:
+            return Output(np.array([0.0, 0.0, _IDLE_DOWN_ACCEL_MPS2]), self._guid.yaw, True)
+        s = self._state
+        kz, kvz = self._p("MPC_Z_P"), self._p("MPC_Z_VEL_P_ACC")
+        v_tko = self._p("MPC_TKO_SPEED")
+        ramp_t = self._p("MPC_TKO_RAMP_T")
+        frac = min((now_s - start) / ramp_t, 1.0) if ramp_t > 0.0 else 1.0
+        v_init = G_MPS2 / kvz
+        v_ramp = v_init + (-v_tko - v_init) * frac  # NED, + down
+        err = s.pos_ned_m[2] - tgt[2]  # > 0: below the target
+        v_brake = _braking_speed(self._p("MPC_JERK_AUTO"), self._p("MPC_ACC_UP_MAX"), err)
+        v_pos = -min(v_brake, v_tko) if err > 0.0 else min(-kz * err,
+                                                           self._p("MPC_Z_VEL_MAX_DN"))
+        v_sp = max(v_ramp, v_pos)
+        a = self._pos_vel_loop(np.array([tgt[0], tgt[1], np.nan]), np.full(3, np.nan),
+                               np.full(3, np.nan))
+        a[2] = min(max(kvz * (v_sp - s.vel_ned_mps[2]), -self._p("MPC_ACC_UP_MAX")),
+                   self._p("MPC_ACC_DOWN_MAX"))
+        return self._out(a)
+
+    def _ap_takeoff_output(self, now_s: float, tgt: np.ndarray, dt_s: float) -> Output:
+        """ArduCopter GUIDED take-off (real timing): MOT_SPOOL_TIME, TKOFF_SLEW_TIME of throttle
+        slew to hover before lift-off, then a climb-rate target accelerated at WPNAV_ACCEL_Z up
+        to WPNAV_SPEED_UP, limited by the square-root approach to the target altitude."""
+        start = self._climb_start_s(self._p("MOT_SPOOL_TIME")) + self._p("TKOFF_SLEW_TIME")
+        if now_s < start:
+            self._takeoff_vz = 0.0
+            return Output(np.array([0.0, 0.0, _IDLE_DOWN_ACCEL_MPS2]), self._guid.yaw, True)
+        s = self._state
+        acc = self._p("WPNAV_ACCEL_Z") / 100.0
+        v_up = min(self._p("WPNAV_SPEED_UP") / 100.0,
+                   _sqrt_speed(s.pos_ned_m[2] - tgt[2], self._p("PSC_POSZ_P"), acc))
+        up = -self._takeoff_vz
+        up = min(v_up, up + acc * dt_s) if v_up > up else max(v_up, up - acc * dt_s)
+        self._takeoff_vz = -up
+        return self._out(self._pos_vel_loop(np.array([tgt[0], tgt[1], np.nan]),
+                                            np.array([np.nan, np.nan, -up]),
+                                            np.full(3, np.nan)))
+
     def update(self, now_s: float, state: VehicleState) -> Output:
         """Advance the mode machine to ``now_s`` with the vehicle ``state``; return the command."""
         self._state = state
+        if self.boot_s is None:
+            self.boot_s = now_s
+        for text in self.warmup.advance(now_s - self.boot_s):
+            self._say(SEV_INFO, text)
+        dt = now_s - self._last_update_s if self._last_update_s is not None else 0.0
+        self._last_update_s = now_s
         self._check_ground(now_s)
         if not self.armed:
             self._guid.yaw = state.yaw_ned_rad
@@ -629,12 +859,16 @@ class Autopilot:
             if tgt is None:
                 self._set_mode("HOLD", now_s)
                 return self._hold_or_idle()
-            if abs(state.pos_ned_m[2] - tgt[2]) < 0.15 and abs(state.vel_ned_mps[2]) < 0.3:
+            # real timing: the navigator's take-off item is reached within NAV_MC_ALT_RAD
+            if (abs(state.pos_ned_m[2] - tgt[2]) < self._p("NAV_MC_ALT_RAD") if self.real else
+                    abs(state.pos_ned_m[2] - tgt[2]) < 0.15 and abs(state.vel_ned_mps[2]) < 0.3):
                 self._set_mode("HOLD", now_s)
                 self._guid.pos = tgt.copy()
                 self._takeoff_target = None
                 self._say(SEV_INFO, "Takeoff complete")
                 return self._hold_or_idle()
+            if self.real:
+                return self._px4_takeoff_output(now_s, tgt)
             return self._out(self._pos_vel_loop(tgt, np.full(3, np.nan), np.full(3, np.nan),
                                                 vmax_up=self._p("MPC_TKO_SPEED")))
         if mode == "LAND":
@@ -644,7 +878,7 @@ class Autopilot:
         if mode == "RTL":
             return self._rtl_output(now_s)
         if mode == "GUIDED":
-            return self._guided_output(now_s)
+            return self._guided_output(now_s, dt)
         return self._hold_or_idle()
 
     def _hold_or_idle(self) -> Output:
@@ -674,7 +908,7 @@ class Autopilot:
             return self._idle()
         return self._out(self._pos_vel_loop(sp.pos, sp.vel, sp.acc))
 
-    def _guided_output(self, now_s: float) -> Output:
+    def _guided_output(self, now_s: float, dt_s: float = 0.0) -> Output:
         s = self._state
         tgt = self._takeoff_target
         sp = self.setpoint
@@ -682,6 +916,8 @@ class Autopilot:
             if abs(s.pos_ned_m[2] - tgt[2]) < 0.15 and abs(s.vel_ned_mps[2]) < 0.3:
                 self._takeoff_target = None
                 self._guid.pos = tgt.copy()
+            elif self.real:
+                return self._ap_takeoff_output(now_s, tgt, dt_s)
             return self._out(self._pos_vel_loop(tgt, np.full(3, np.nan), np.full(3, np.nan)))
         if sp is None:
             return self._hold_or_idle()
@@ -738,12 +974,30 @@ class Autopilot:
         return self._out(self._land_output(np.zeros(3)))
 
     # ------------------------------------------------------------------ ground / auto-disarm
+    def _land_detector(self, now_s: float) -> None:
+        """Real timing: declare "landed" after the autopilot's detector trigger time on the
+        ground (PX4: ground contact, maybe landed, landed = LNDMC_TRIG_TIME / 3 + / 3 + 1x;
+        ArduCopter: LAND_DETECTOR_TRIGGER_SEC = 1 s)."""
+        if not self._state.on_ground:
+            self._contact_since_s = None
+            self._land_complete_s = None
+            return
+        if self._contact_since_s is None:
+            self._contact_since_s = now_s
+        trigger = (5.0 / 3.0 * self._p("LNDMC_TRIG_TIME") if self.flavour == "px4"
+                   else _AP_LAND_DETECTOR_TRIGGER_S)
+        if self._land_complete_s is None and now_s - self._contact_since_s >= trigger:
+            self._land_complete_s = now_s
+
     def _check_ground(self, now_s: float) -> None:
         s = self._state
+        if self.real:
+            self._land_detector(now_s)
         if not self.armed:
             return
         if not s.on_ground:
             self.taken_off = True
+        if not (self.landed() if self.real else s.on_ground):
             self.landed_since_s = None
             return
         if self.landed_since_s is None:
@@ -763,8 +1017,10 @@ class Autopilot:
                     self._do_disarm(now_s, "Disarmed: no takeoff after arming")
             return
         if self.mode == "LAND" and self.taken_off:
-            self.counters.auto_disarms += 1
-            self._do_disarm(now_s, "Disarming motors: landed")
+            # real timing: the motors spool down (MOT_SPOOL_TIME) before LAND disarms
+            if not self.real or now_s - self.landed_since_s >= self._p("MOT_SPOOL_TIME"):
+                self.counters.auto_disarms += 1
+                self._do_disarm(now_s, "Disarming motors: landed")
             return
         delay = self._p("DISARM_DELAY")
         if delay > 0 and now_s - self.landed_since_s >= delay and self._takeoff_target is None:

@@ -12,6 +12,14 @@ streams nothing but HEARTBEAT and a slow SYS_STATUS until asked). Sockets are no
 nothing here sleeps. Malformed datagrams, unknown message ids and messages it does not handle
 are dropped and counted in :attr:`Endpoint.counters`, never raised.
 
+Real timing (the autopilot's ``timing == "real"``): SYS_STATUS health, EKF_STATUS_REPORT,
+GPS_RAW_INT and HOME_POSITION follow the estimator warm-up (:class:`sim_bridge.autopilot.Warmup`);
+the HEARTBEAT keeps its 1 Hz schedule on arming (both flavours) and on mode changes (PX4; an
+ArduCopter mode change is sent at once); the PX4 flavour sends no informational STATUSTEXT (PX4
+reports those through the events protocol); PX4's home comes from the float32 parameters
+SIH_LOC_LAT0/LON0 (steps of ~0.4 m in latitude). Fast timing: healthy from the start, every
+change in a HEARTBEAT at once, double-precision home.
+
 Frames: LOCAL_POSITION_NED is NED metres from the vehicle's home; GLOBAL_POSITION_INT is the
 home's geodetic position plus that offset (pymap3d), ``relative_alt`` above home.
 """
@@ -25,6 +33,7 @@ from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import pymap3d
 from pymavlink.dialects.v20 import ardupilotmega as apm_dialect
 from pymavlink.dialects.v20 import common as common_dialect
@@ -44,6 +53,9 @@ MAV_AUTOPILOT_PX4 = 12
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 # SYS_STATUS sensor bits: GYRO|ACCEL|MAG|ABS_PRESSURE|GPS|MOTOR_OUTPUTS|AHRS|PREARM_CHECK
 SENSORS = 0x1020802F
+SENSOR_GPS = 1 << 5
+SENSOR_AHRS = 1 << 21
+SENSOR_PREARM_CHECK = 1 << 28
 SENSOR_GEOFENCE = 1 << 20
 PX4_CAPABILITIES = 0xE8FF  # 59647, what PX4 main advertises
 AP_CAPABILITIES = 0xFBEF
@@ -52,6 +64,7 @@ AP_SW_VERSION = (4 << 24) | (5 << 16) | (0 << 8) | 255  # 4.5.0 official
 
 # message ids
 HEARTBEAT, SYS_STATUS, GPS_RAW_INT, ATTITUDE, ATTITUDE_QUATERNION = 0, 1, 24, 30, 31
+RAW_IMU, SCALED_IMU, HIGHRES_IMU, EKF_STATUS_REPORT = 27, 26, 105, 193
 LOCAL_POSITION_NED, GLOBAL_POSITION_INT, VFR_HUD, BATTERY_STATUS = 32, 33, 74, 147
 AUTOPILOT_VERSION, HOME_POSITION, EXTENDED_SYS_STATE = 148, 242, 245
 
@@ -67,17 +80,18 @@ PX4_GCS_RATES = {
     HOME_POSITION: 0.2, VFR_HUD: 4.0,
 }
 AP_RATES = {SYS_STATUS: 0.2}
-STREAMABLE = frozenset(PX4_API_RATES) | {ATTITUDE_QUATERNION}
+STREAMABLE = frozenset(PX4_API_RATES) | {ATTITUDE_QUATERNION, RAW_IMU, SCALED_IMU, HIGHRES_IMU}
+AP_STREAMABLE = STREAMABLE | {EKF_STATUS_REPORT}  # ardupilotmega dialect only
 MAX_RATE_HZ = 250.0
 # REQUEST_DATA_STREAM groups (ArduPilot)
 DATA_STREAMS = {
     1: (GPS_RAW_INT,),
     2: (SYS_STATUS, GPS_RAW_INT),
-    3: (),
+    3: (RAW_IMU, SCALED_IMU),
     6: (GLOBAL_POSITION_INT, LOCAL_POSITION_NED),
     10: (ATTITUDE,),
     11: (VFR_HUD,),
-    12: (BATTERY_STATUS, EXTENDED_SYS_STATE),
+    12: (BATTERY_STATUS, EXTENDED_SYS_STATE, EKF_STATUS_REPORT),
 }
 
 # commands
@@ -172,6 +186,12 @@ class Endpoint:
         self.home = (float(home[0]), float(home[1]), float(home[2]))
         self.flavour = autopilot.flavour
         self.is_px4 = self.flavour == "px4"
+        self.real = autopilot.real
+        self.streamable = STREAMABLE if self.is_px4 else AP_STREAMABLE
+        if self.real and self.is_px4:  # PX4 keeps its home in float32 parameters
+            params.set("SIH_LOC_LAT0", float(home[0]))
+            params.set("SIH_LOC_LON0", float(home[1]))
+            home = (float(np.float32(home[0])), float(np.float32(home[1])), home[2])
         dialect = common_dialect if self.is_px4 else apm_dialect
         self.M = dialect
         api_rates = PX4_API_RATES if self.is_px4 else AP_RATES
@@ -192,6 +212,7 @@ class Endpoint:
         self.counters: Counter[str] = Counter()
         self.unhandled_types: Counter[str] = Counter()
         self._next_heartbeat = 0.0
+        self._hb_custom_mode: int | None = None  # custom_mode of the last HEARTBEAT sent
         self._boot_s: float | None = None
         self._kin: Kinematics | None = None
         self._kin_fn: Callable[[], Kinematics] | None = None
@@ -341,7 +362,10 @@ class Endpoint:
         elif cmd in (CMD_REQUEST_MESSAGE, CMD_REQUEST_CAPABILITIES, CMD_GET_HOME):
             msgid = {CMD_REQUEST_CAPABILITIES: AUTOPILOT_VERSION,
                      CMD_GET_HOME: HOME_POSITION}.get(cmd, int(_fin(p[0])))
-            if msgid in STREAMABLE or msgid in (AUTOPILOT_VERSION, HEARTBEAT):
+            if msgid == HOME_POSITION and not self._home_set():
+                # home not set yet: PX4 accepts and sends nothing, ArduPilot fails the request
+                res = ap.Result(ap.ACCEPTED if self.is_px4 else ap.FAILED)
+            elif msgid in self.streamable or msgid in (AUTOPILOT_VERSION, HEARTBEAT):
                 res = ap.Result(ap.ACCEPTED)
                 follow_up = lambda: self._send_message(lk, msgid)  # noqa: E731
             else:
@@ -369,7 +393,7 @@ class Endpoint:
         return self.autopilot.reposition(self._now, target)
 
     def _set_interval(self, lk: Link, msgid: int, interval_us: float) -> ap.Result:
-        if msgid not in STREAMABLE:
+        if msgid not in self.streamable:
             return ap.Result(ap.DENIED)
         us = _fin(interval_us)
         if us < 0:
@@ -494,11 +518,19 @@ class Endpoint:
     }
 
     # ------------------------------------------------------------------ send
+    def _home_set(self) -> bool:
+        return self.autopilot.health().position
+
     def _flush_autopilot_events(self) -> None:
         changed, texts = self.autopilot.drain_events()
-        if changed:
-            self._next_heartbeat = self._now  # a mode/arming change shows at once
+        if changed and (not self.real or (
+                not self.is_px4 and self.autopilot.custom_mode() != self._hb_custom_mode)):
+            # fast: a mode/arming change shows at once; real: only an ArduCopter mode change
+            # does, PX4 and arming wait for the 1 Hz schedule
+            self._next_heartbeat = self._now
         for st in texts:
+            if self.real and self.is_px4 and st.severity >= ap.SEV_NOTICE:
+                continue  # PX4 reports these as events, not STATUSTEXT
             for lk in self.links:
                 lk.tx.statustext_send(st.severity, st.text.encode()[:50])
 
@@ -532,6 +564,7 @@ class Endpoint:
 
     def _send_heartbeat(self, lk: Link) -> None:
         a = self.autopilot
+        self._hb_custom_mode = a.custom_mode()
         lk.tx.heartbeat_send(MAV_TYPE_QUADROTOR,
                              MAV_AUTOPILOT_PX4 if self.is_px4 else MAV_AUTOPILOT_ARDUPILOTMEGA,
                              a.base_mode(), a.custom_mode(), a.system_status())
@@ -560,8 +593,13 @@ class Endpoint:
             k = self._kinematics()
             tx.attitude_quaternion_send(t_ms, *k.quaternion_ned, *k.rates_frd_radps)
         elif msgid == SYS_STATUS:
-            tx.sys_status_send(SENSORS, SENSORS, SENSORS | SENSOR_GEOFENCE, 100, 16000, 500, 90,
-                               0, 0, 0, 0, 0, 0)
+            present, enabled, health = self._sensor_bits()
+            tx.sys_status_send(present, enabled, health, 100, 16000, 500, 90, 0, 0, 0, 0, 0, 0)
+        elif msgid == EKF_STATUS_REPORT:
+            tx.ekf_status_report_send(self.autopilot.warmup.ekf_flags(), 0.02, 0.05, 0.03, 0.01,
+                                      0.0)
+        elif msgid in (HIGHRES_IMU, RAW_IMU, SCALED_IMU):
+            self._send_imu(lk, msgid)
         elif msgid == EXTENDED_SYS_STATE:
             tx.extended_sys_state_send(0, self.autopilot.landed_state())
         elif msgid == GPS_RAW_INT:
@@ -570,7 +608,8 @@ class Endpoint:
             v = k.vel_ned_mps
             gs = math.hypot(v[0], v[1])
             cog = int(math.degrees(math.atan2(v[1], v[0])) % 360.0 * 100) % 36000
-            tx.gps_raw_int_send(int(self._now * 1e6), 3, int(round(lat * 1e7)),
+            fix = 3 if self.is_px4 or self.autopilot.health().gps else 0
+            tx.gps_raw_int_send(int(self._now * 1e6), fix, int(round(lat * 1e7)),
                                 int(round(lon * 1e7)), int(round(alt * 1000)), 80, 120,
                                 int(gs * 100), cog if gs > 0.2 else 65535, 10)
         elif msgid == BATTERY_STATUS:
@@ -583,6 +622,8 @@ class Endpoint:
             hdg = int(math.degrees(k.attitude_ned_rad[2]) % 360.0)
             tx.vfr_hud_send(gs, gs, hdg, k.throttle_pct, self._geodetic()[2], -v[2])
         elif msgid == HOME_POSITION:
+            if not self._home_set():
+                return
             lat, lon, alt = self.home
             tx.home_position_send(int(round(lat * 1e7)), int(round(lon * 1e7)),
                                   int(round(alt * 1000)), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
@@ -593,6 +634,53 @@ class Endpoint:
             tx.autopilot_version_send(caps, sw, sw, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
                                       0x4E4F4D0000000000 + self.sysid)
         self.counters["tx"] += 1
+
+
+    def _sensor_bits(self) -> tuple[int, int, int]:
+        """SYS_STATUS present/enabled/health for the estimator's warm-up state.
+
+        Before the estimator is ready the GPS (ArduPilot: until its fix; PX4: until the
+        pre-flight checks pass), AHRS and PREARM_CHECK health bits are clear, which is what
+        MAVSDK's position and armable health flags read."""
+        h = self.autopilot.health()
+        present = enabled = SENSORS
+        health = SENSORS | SENSOR_GEOFENCE
+        if not h.gps:
+            health &= ~SENSOR_GPS
+            if not self.is_px4:
+                present &= ~SENSOR_GPS
+                enabled &= ~SENSOR_GPS
+        if not h.aligned:
+            health &= ~SENSOR_AHRS
+        if not h.armable:
+            health &= ~SENSOR_PREARM_CHECK
+        return present, enabled, health
+
+    def _send_imu(self, lk: Link, msgid: int) -> None:
+        """HIGHRES_IMU (SI), RAW_IMU / SCALED_IMU (mg, mrad/s, mgauss): the specific force of
+        a vehicle in steady flight (gravity seen in the FRD body frame), the body rates, a
+        fixed magnetic field and the pressure at the current altitude."""
+        k = self._kinematics()
+        roll, pitch, _ = k.attitude_ned_rad
+        g = ap.G_MPS2
+        acc = (g * math.sin(pitch), -g * math.sin(roll) * math.cos(pitch),
+               -g * math.cos(roll) * math.cos(pitch))
+        gyro = k.rates_frd_radps
+        mag = (0.21, 0.01, 0.42)  # gauss, a mid-latitude field
+        alt = self._geodetic()[2]
+        press_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
+        tx = lk.tx
+        if msgid == HIGHRES_IMU:
+            tx.highres_imu_send(int(self._now * 1e6), *acc, *gyro, *mag, press_hpa, 0.0, alt,
+                                25.0, 0x1FFF)
+        else:
+            mg = [int(round(a / g * 1000.0)) for a in acc]
+            mr = [int(round(w * 1000.0)) for w in gyro]
+            mgs = [int(round(m * 1000.0)) for m in mag]
+            if msgid == RAW_IMU:
+                tx.raw_imu_send(int(self._now * 1e6), *mg, *mr, *mgs)
+            else:
+                tx.scaled_imu_send(self._t_ms(), *mg, *mr, *mgs)
 
 
 def _fin(x: float, default: float = 0.0) -> float:

@@ -70,6 +70,7 @@ class FlyOptions:
     out_dir: Path | None = None
     autopilot: str | None = None  # None: the mission's [vehicle] autopilot
     response: str | None = None  # None: the mission's [vehicle] response
+    timing: str | None = None  # None: the mission's [vehicle] timing (auto|real|fast)
     timeout_s: float | None = None  # None: derived from the mission
     instance_base: int = 0
     zenoh_base_port: int | None = None  # None: the mission's [transport] base_port
@@ -352,6 +353,7 @@ class Launcher:
         self.children: list[Child] = []
         self.autopilot = opts.autopilot or mission.vehicle.autopilot
         self.response = opts.response or mission.vehicle.response
+        self.timing = opts.timing or mission.vehicle.timing
         self.ids = tuple(mission.ids)
         self.t_start = time.time()
 
@@ -414,6 +416,7 @@ class Launcher:
             cmd = [
                 *py, "swarm", "--instance-base", str(b), "--count", str(len(self.ids)),
                 "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
+                "--timing", self.timing,
                 "--homes", ";".join(f"{la:.9f},{lo:.9f},{al:.3f}" for la, lo, al in homes),
             ]  # fmt: skip
             if self.opts.vehicle_tick_hz is not None:
@@ -426,6 +429,7 @@ class Launcher:
                 *py, "vehicle", "--instance", str(b + i),
                 "--home", f"{lat:.9f},{lon:.9f},{alt:.3f}",
                 "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
+                "--timing", self.timing,
             ]  # fmt: skip
             if self.opts.vehicle_tick_hz is not None:
                 cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
@@ -749,6 +753,7 @@ def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
         plots=opts.plots,
         extra={
             "response": launcher.response,
+            "timing": launcher.timing,
             "out_dir": str(out_dir),
             "wall_time_s": round(elapsed, 2),
             "timeout_s": opts.timeout_s,

@@ -56,9 +56,22 @@ def _px4_defaults(sysid: int) -> list[Param]:
         Param("MPC_ACC_UP_MAX", f, 4.0, 1.0, 15.0),
         Param("MPC_ACC_DOWN_MAX", f, 3.0, 1.0, 15.0),
         Param("MPC_TKO_SPEED", f, 1.5, 1.0, 5.0),
+        Param("MPC_TKO_RAMP_T", f, 3.0, 0.0, 10.0),  # s, take-off velocity ramp
+        Param("MPC_JERK_AUTO", f, 4.0, 1.0, 80.0),  # m/s^3, auto trajectory jerk limit
+        Param("NAV_MC_ALT_RAD", f, 0.8, 0.05, 200.0),  # m, take-off altitude acceptance
+        Param("COM_SPOOLUP_TIME", f, 1.0, 0.0, 30.0),  # s, motors spin up before a take-off
         Param("MPC_LAND_SPEED", f, 0.7, 0.6, 4.0),
+        Param("MPC_LAND_ALT1", f, 10.0, 0.0, 122.0),  # m, below: land speed slows linearly
+        Param("MPC_LAND_ALT2", f, 5.0, 0.0, 122.0),  # m, below: MPC_LAND_SPEED
+        Param("MPC_LAND_ALT3", f, 1.0, 0.0, 122.0),  # m, below: MPC_LAND_CRWL
+        Param("MPC_LAND_CRWL", f, 0.3, 0.1, 10.0),  # m/s, final slow phase
+        Param("LNDMC_TRIG_TIME", f, 1.0, 0.1, 10.0),  # s, land detector trigger time
         Param("MPC_TILTMAX_AIR", f, 45.0, 20.0, 89.0),
         Param("BAT1_N_CELLS", i, 4, 1, 16),
+        # SIH home (float32 like every PX4 float parameter: ~0.4 m steps in latitude);
+        # set from the vehicle's home by ParamTable.set_home
+        Param("SIH_LOC_LAT0", f, 47.397742, -90.0, 90.0),
+        Param("SIH_LOC_LON0", f, 8.545594, -180.0, 180.0),
     ]
 
 
@@ -69,6 +82,10 @@ def _ardupilot_defaults(sysid: int) -> list[Param]:
         Param("FRAME_CLASS", i, 1, 0, 20),
         Param("GUID_TIMEOUT", f, 3.0, 0.1, 5.0),
         Param("DISARM_DELAY", i, 10, 0, 127),
+        Param("MOT_SPOOL_TIME", f, 0.5, 0.0, 2.0),  # s, spool up (and down) time
+        Param("TKOFF_SLEW_TIME", f, 2.0, 0.25, 5.0),  # s, take-off throttle slew to hover
+        Param("WPNAV_ACCEL_Z", f, 100.0, 50.0, 500.0),  # cm/s/s, take-off/landing accel
+        Param("LAND_ALT_LOW", i, 1000, 100, 10000),  # cm, below: LAND_SPEED
         Param("PILOT_TKOFF_ALT", f, 0.0, 0.0, 1000.0),
         Param("RTL_ALT", i, 1500, 200, 300000),  # cm
         Param("LAND_SPEED", i, 50, 30, 200),  # cm/s

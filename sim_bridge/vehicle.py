@@ -32,6 +32,17 @@ from sim_bridge.params import ParamTable
 
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL default home (lat deg, lon deg, m AMSL)
 TICK_HZ = 250.0
+TIMING_CHOICES = ("auto", "real", "fast")
+
+
+def resolve_timing(timing: str, response: str) -> str:
+    """"real" or "fast" for a ``timing`` choice: "auto" is fast for the ``ideal`` response and
+    real for every other (realistic, per-autopilot) response. ValueError on an unknown one."""
+    if timing not in TIMING_CHOICES:
+        raise ValueError(f"unknown timing {timing!r}; use auto, real or fast")
+    if timing == "auto":
+        return "fast" if response == "ideal" else "real"
+    return timing
 
 
 class EmulatedVehicle:
@@ -47,16 +58,19 @@ class EmulatedVehicle:
         api_target_port: int | None = None,
         api_bind_port: int | None = None,
         gcs_bind_port: int | None = None,
+        timing: str = "fast",
     ) -> None:
         """Create and bind the vehicle (raises OSError when a port is taken, ValueError on
-        bad arguments)."""
+        bad arguments). ``timing``: "real", "fast" or "auto" (:func:`resolve_timing`)."""
         if instance < 0:
             raise ValueError("instance must be >= 0")
+        timing = resolve_timing(timing, response)
+        self.timing = timing
         self.instance = instance
         self.sysid = instance + 1
         self.params = ParamTable.for_autopilot(autopilot, self.sysid)
         self.airframe = Airframe(response=response)
-        self.autopilot = Autopilot(autopilot, self.params, home_alt_amsl_m=home[2])
+        self.autopilot = Autopilot(autopilot, self.params, home_alt_amsl_m=home[2], timing=timing)
         self.endpoint = Endpoint(instance, self.autopilot, self.params, home, gcs_port,
                                  api_target_port, api_bind_port, gcs_bind_port)
         self._weight_n = self.airframe.params.weight_n

@@ -35,6 +35,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="emulated vehicle response (default: the mission's [vehicle] response)",
     )  # fmt: skip
     p.add_argument(
+        "--timing", choices=("auto", "real", "fast"), default=None,
+        help="emulated start-up/switch timing: real (like the real autopilot: PX4 healthy after "
+        "~4 s, ArduCopter after ~41 s), fast (healthy at once), auto (fast for the ideal "
+        "response, else real); default: the mission's [vehicle] timing",
+    )  # fmt: skip
+    p.add_argument(
         "--timeout", type=float, default=None, metavar="S",
         help="bound on the whole run in seconds (default: the mission's phase timeouts, "
         "formation duration and hold, plus 30 s)",
@@ -83,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
         out_dir=args.out,
         autopilot=args.autopilot,
         response=args.response,
+        timing=args.timing,
         timeout_s=args.timeout,
         instance_base=args.instance_base,
         zenoh_base_port=args.zenoh_base_port,

@@ -29,6 +29,10 @@ def add_vehicle_options(p: argparse.ArgumentParser) -> None:
                    help="home (deg, deg, m AMSL); default PX4 SITL's 47.397742,8.545594,488")
     p.add_argument("--response", default="ideal", metavar="ideal|realistic",
                    help="ideal = the paper's linearization; realistic = PX4-like lag/limits")
+    p.add_argument("--timing", default="auto", metavar="auto|real|fast",
+                   help="start-up and switch timing: real = like the real autopilot (PX4 healthy "
+                   "after ~4 s, ArduCopter after ~41 s, real take-off/landing profiles), fast = "
+                   "healthy at once; auto (default) = fast for --response ideal, else real")
     p.add_argument("--gcs-port", default="14550", metavar="P",
                    help="GCS link target port on 127.0.0.1 (default 14550; 0 = no GCS link)")
     p.add_argument("--tick-hz", default="250", metavar="HZ",
@@ -53,6 +57,8 @@ def vehicle_options(args: argparse.Namespace) -> dict:
         raise UserError(f"--autopilot: {args.autopilot!r} unknown; use px4 or ardupilot")
     if args.response not in ("ideal", "realistic"):
         raise UserError(f"--response: {args.response!r} unknown; use ideal or realistic")
+    if args.timing not in ("auto", "real", "fast"):
+        raise UserError(f"--timing: {args.timing!r} unknown; use auto, real or fast")
     home = DEFAULT_HOME
     if args.home is not None:
         try:
@@ -68,7 +74,7 @@ def vehicle_options(args: argparse.Namespace) -> dict:
     if not 50.0 <= tick <= 2000.0:
         raise UserError(f"--tick-hz: {tick:g} out of range [50, 2000]; e.g. 250")
     return {"autopilot": args.autopilot, "home": home, "response": args.response,
-            "gcs_port": gcs, "tick_hz": tick}
+            "gcs_port": gcs, "tick_hz": tick, "timing": args.timing}
 
 
 def check_ports(instances: list[int], gcs_port: int) -> None:
@@ -104,7 +110,7 @@ def open_vehicles(instances: list[int], opts: dict, homes: list | None = None) -
         for k, i in enumerate(instances):
             home = homes[k] if homes else opts["home"]
             made.append(EmulatedVehicle(i, opts["autopilot"], home, opts["response"],
-                                        opts["gcs_port"]))
+                                        opts["gcs_port"], timing=opts.get("timing", "fast")))
     except OSError as exc:
         for v in made:
             v.close()
@@ -144,7 +150,8 @@ def run(args: argparse.Namespace) -> int:
     gcs = (f"gcs 127.0.0.1:{18570 + inst} -> 127.0.0.1:{opts['gcs_port']}"
            if opts["gcs_port"] else "gcs off")
     label = (f"vehicle: instance {inst} sysid {inst + 1} {opts['autopilot']} "
-             f"{opts['response']}: api 127.0.0.1:{14580 + inst} -> 127.0.0.1:{14540 + inst}, "
+             f"{opts['response']} timing {vehicles[0].timing}: "
+             f"api 127.0.0.1:{14580 + inst} -> 127.0.0.1:{14540 + inst}, "
              f"{gcs}, home {opts['home'][0]:.7f},{opts['home'][1]:.7f},{opts['home'][2]:.1f}")
     sys.stdout.flush()
     return run_loop(vehicles, opts, label, f"vehicle: instance {inst}")
