@@ -233,7 +233,8 @@ PX4_WARMUP = (
 AP_WARMUP = (
     WarmupStage(0.0, texts=("ArduCopter V4.7.0-dev (90700977)", "Frame: QUAD/PLUS",
                             "RCOut: PWM:1-12", "Barometer 1 calibration complete",
-                            "Init ArduCopter")),
+                            "Barometer 2 calibration complete", "Init ArduCopter")),
+    WarmupStage(0.5, texts=("AHRS: DCM active", "ArduPilot Ready")),
     WarmupStage(1.0, texts=("EKF3 IMU0 initialised", "EKF3 IMU1 initialised",
                             "AHRS: EKF3 active")),
     WarmupStage(2.0, aligned=True, texts=("EKF3 IMU0 tilt alignment complete",
@@ -241,13 +242,18 @@ AP_WARMUP = (
     WarmupStage(2.5, aligned=True, texts=("EKF3 IMU0 MAG0 initial yaw alignment complete",
                                           "EKF3 IMU1 MAG0 initial yaw alignment complete")),
     WarmupStage(4.0, aligned=True, gps=True,
-                texts=("GPS 1: detected u-blox at 230400 baud",)),
+                texts=("GPS 1: detected u-blox at 230400 baud",
+                       "u-blox 1 HW: 00080000 SW: 1.00 (59842)")),
     WarmupStage(22.5, aligned=True, gps=True, armable=True,
                 texts=("Field Elevation Set: 488m",)),
     WarmupStage(40.5, aligned=True, gps=True, armable=True, position=True,
                 texts=("EKF3 IMU0 origin set", "EKF3 IMU1 origin set",
                        "EKF3 IMU0 is using GPS", "EKF3 IMU1 is using GPS")),
 )
+# ArduCopter's EKF3 completes its yaw alignment again once airborne (both IMU cores)
+AP_INFLIGHT_TEXTS = ("EKF3 IMU0 MAG0 in-flight yaw alignment complete",
+                     "EKF3 IMU1 MAG0 in-flight yaw alignment complete")
+_INFLIGHT_ALIGN_HEIGHT_M = 1.5
 _READY_STAGE = WarmupStage(0.0, aligned=True, gps=True, armable=True, position=True)
 
 
@@ -331,6 +337,7 @@ class Autopilot:
         self._contact_since_s: float | None = None  # land detector: on the ground since
         self._land_complete_s: float | None = None
         self._last_update_s: float | None = None
+        self._inflight_aligned = False
         self.params = params
         self.home_alt_amsl_m = float(home_alt_amsl_m)
         self.mode = "HOLD" if flavour == "px4" else "STABILIZE"
@@ -840,6 +847,11 @@ class Autopilot:
             self.boot_s = now_s
         for text in self.warmup.advance(now_s - self.boot_s):
             self._say(SEV_INFO, text)
+        if (self.real and self.flavour == "ardupilot" and not self._inflight_aligned
+                and self.armed and -state.pos_ned_m[2] > _INFLIGHT_ALIGN_HEIGHT_M):
+            self._inflight_aligned = True
+            for text in AP_INFLIGHT_TEXTS:
+                self._say(SEV_INFO, text)
         dt = now_s - self._last_update_s if self._last_update_s is not None else 0.0
         self._last_update_s = now_s
         self._check_ground(now_s)

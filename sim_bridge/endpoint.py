@@ -576,9 +576,13 @@ class Endpoint:
         if msgid == HEARTBEAT:
             self._send_heartbeat(lk)
         elif msgid == LOCAL_POSITION_NED:
+            if not self._home_set():
+                return  # no local position before the estimator has one (MAVSDK: "ok" on any)
             k = self._kinematics()
             tx.local_position_ned_send(t_ms, *k.pos_ned_m, *k.vel_ned_mps)
         elif msgid == GLOBAL_POSITION_INT:
+            if self.is_px4 and not self._home_set():
+                return  # PX4 publishes no global position before it is valid
             k = self._kinematics()
             lat, lon, alt = self._geodetic()
             v = k.vel_ned_mps
