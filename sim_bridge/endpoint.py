@@ -191,7 +191,7 @@ class Endpoint:
         if self.real and self.is_px4:  # PX4 keeps its home in float32 parameters
             params.set("SIH_LOC_LAT0", float(home[0]))
             params.set("SIH_LOC_LON0", float(home[1]))
-            home = (float(np.float32(home[0])), float(np.float32(home[1])), home[2])
+            self.home = (float(np.float32(home[0])), float(np.float32(home[1])), self.home[2])
         dialect = common_dialect if self.is_px4 else apm_dialect
         self.M = dialect
         api_rates = PX4_API_RATES if self.is_px4 else AP_RATES
