@@ -188,6 +188,7 @@ def table(rows: list[Timing]) -> str:
                        ("armable, s after start", "armable_s"),
                        ("local position ok, s after start", "local_ok_s"),
                        ("boot to healthy (all 7 flags), s", "healthy_s"),
+                       ("healthy after the first HEARTBEAT, s", "healthy_after_hb_s"),
                        ("armed flag after ACK, s", "armed_seen_s"),
                        ("take-off to 4 m, s", "takeoff_4m_s"),
                        ("mode after take-off", "mode_after_takeoff"),
@@ -195,15 +196,13 @@ def table(rows: list[Timing]) -> str:
                        ("land (from 5 m) to on-ground, s", "on_ground_s"),
                        ("on-ground to disarmed, s", "disarm_after_s"),
                        ("STATUSTEXT in the flight", "statustexts")):
-        vals = [getattr(r, key) for r in rows]
+        vals = [r.healthy_s - r.connect_s if key == "healthy_after_hb_s" else getattr(r, key)
+                for r in rows]
         cells = [f(v) if isinstance(v, float) else str(v) for v in vals]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    rates = ", ".join(f"{k} {v}" for k, v in rows[0].rates.items() if k in
-                      ("imu", "health", "raw_imu"))
     lines.append("| set_rate_imu/health/raw_imu | " + " | ".join(
         ", ".join(r.rates.get(k, "?") for k in ("imu", "health", "raw_imu")) for r in rows)
         + " |")
-    del rates
     return "\n".join(lines)
 
 

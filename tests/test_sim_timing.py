@@ -254,11 +254,12 @@ def test_px4_armed_flag_rides_the_1hz_heartbeat() -> None:
 
 @pytest.mark.slow
 def test_px4_real_flight_over_mavsdk() -> None:
-    """MAVSDK sees PX4 SIH's timing: healthy in 4-6 s, armed 0-1 s after the ACK, take-off to
-    4 m in 7.2-8.0 s (+-10 %) then HOLD, LAND seen within 1 s, disarmed 2 s after on-ground
-    (COM_DISARM_LAND + the 1 Hz HEARTBEAT), no STATUSTEXT, imu/health/raw_imu accepted."""
+    """MAVSDK sees PX4 SIH's timing: healthy 4-6 s after start, armed 0-1 s after the ACK,
+    take-off to 4 m in 7.2-8.0 s (+-10 %) then HOLD, LAND seen within 1 s, disarmed 2 s after
+    on-ground (COM_DISARM_LAND + the 1 Hz HEARTBEAT), no STATUSTEXT, imu/health/raw_imu accepted."""
     r = probe("px4", "real", 55)
-    assert 4.0 <= r.healthy_s <= 6.0, r
+    # from the first HEARTBEAT (process start-up cost excluded: it depends on the machine load)
+    assert 3.5 <= r.healthy_s - r.connect_s <= 5.5, r
     assert 0.0 <= r.armed_seen_s <= 1.1, r
     assert 0.9 * 7.2 <= r.takeoff_4m_s <= 1.1 * 8.0, r
     assert r.mode_after_takeoff == "HOLD"
@@ -275,9 +276,9 @@ def test_ardupilot_real_flight_over_mavsdk() -> None:
     ~41 s, take-off to 4 m in ~6.1 s staying GUIDED (MAVSDK: OFFBOARD), LAND seen at once,
     disarmed ~1 s after on-ground, many STATUSTEXTs (24 measured), rates accepted."""
     r = probe("ardupilot", "real", 56)
-    assert 21.0 <= r.armable_s <= 26.0, r
-    assert 39.0 <= r.healthy_s <= 45.0, r
-    assert r.local_ok_s >= 39.0, r  # no position before the EKF origin is set
+    assert 21.0 <= r.armable_s - r.connect_s <= 25.0, r
+    assert 39.0 <= r.healthy_s - r.connect_s <= 44.0, r
+    assert r.local_ok_s - r.connect_s >= 39.0, r  # no position before the EKF origin is set
     assert 0.0 <= r.armed_seen_s <= 1.1, r
     assert 0.85 * 6.1 <= r.takeoff_4m_s <= 1.15 * 6.1, r
     assert r.mode_after_takeoff == "OFFBOARD"
@@ -293,7 +294,7 @@ def test_ardupilot_real_flight_over_mavsdk() -> None:
 @pytest.mark.parametrize(("autopilot", "inst"), [("px4", 57), ("ardupilot", 58)])
 def test_fast_timing_healthy_in_about_a_second(autopilot: str, inst: int) -> None:
     r = probe(autopilot, "fast", inst, fly=False)
-    assert r.healthy_s <= 1.5, r
+    assert r.healthy_s - r.connect_s <= 1.0, r
     assert all(r.rates[k] == "ACCEPTED" for k in ("imu", "health", "raw_imu")), r.rates
 
 
