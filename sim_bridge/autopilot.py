@@ -217,7 +217,7 @@ class WarmupStage:
     gps: bool = False  # a GPS 3D fix (SYS_STATUS GPS present/health on ArduPilot)
     armable: bool = False  # pre-arm checks pass (SYS_STATUS PREARM_CHECK)
     position: bool = False  # the estimator navigates on a horizontal position
-    texts: tuple[str, ...] = ()
+    texts: tuple[str, ...] = ()  # "{alt}" is the home altitude AMSL, m
 
 
 # PX4 SIH (measured healthy 4-6 s after start): EKF2 aligns at once, but the pre-flight checks
@@ -245,7 +245,7 @@ AP_WARMUP = (
                 texts=("GPS 1: detected u-blox at 230400 baud",
                        "u-blox 1 HW: 00080000 SW: 1.00 (59842)")),
     WarmupStage(22.5, aligned=True, gps=True, armable=True,
-                texts=("Field Elevation Set: 488m",)),
+                texts=("Field Elevation Set: {alt:.0f}m",)),
     WarmupStage(40.5, aligned=True, gps=True, armable=True, position=True,
                 texts=("EKF3 IMU0 origin set", "EKF3 IMU1 origin set",
                        "EKF3 IMU0 is using GPS", "EKF3 IMU1 is using GPS")),
@@ -846,7 +846,7 @@ class Autopilot:
         if self.boot_s is None:
             self.boot_s = now_s
         for text in self.warmup.advance(now_s - self.boot_s):
-            self._say(SEV_INFO, text)
+            self._say(SEV_INFO, text.format(alt=self.home_alt_amsl_m))
         if (self.real and self.flavour == "ardupilot" and not self._inflight_aligned
                 and self.armed and -state.pos_ned_m[2] > _INFLIGHT_ALIGN_HEIGHT_M):
             self._inflight_aligned = True
