@@ -140,7 +140,8 @@ class PhasesSection(_Section):
     takeoff_alt_m: float = Field(0.0, ge=0.0, le=10000.0)
     start_tolerance_m: float = Field(0.3, gt=0.0, le=10.0)
     connect_timeout_s: float = Field(30.0, gt=0.0, le=3600.0)
-    healthy_timeout_s: float = Field(30.0, gt=0.0, le=3600.0)
+    # 60 s: a real ArduCopter started with its companion needs ~41 s for its EKF3 position
+    healthy_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
     takeoff_timeout_s: float = Field(30.0, gt=0.0, le=3600.0)
     barrier_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
     hold_s: float = Field(5.0, ge=0.0, le=3600.0)
@@ -197,6 +198,9 @@ class VehicleSection(_Section):
     response: ResponseName = "ideal"
     estimate: Literal["auto", "none", "px4_ekf2", "ardupilot_ekf3"] = "auto"
     seed: int = Field(0, ge=0, le=999999, description="estimate-error seed")
+    # emulator start-up/switch timing: "real" like the real autopilot, "fast" healthy at once,
+    # "auto" = fast for the ideal response, real for any other (sim-bridge fly --timing)
+    timing: Literal["auto", "real", "fast"] = "auto"
 
 
 class AgentConfig(_Section):

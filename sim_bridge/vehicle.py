@@ -40,6 +40,17 @@ from sim_bridge.truth import TruthLog
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL default home (lat deg, lon deg, m AMSL)
 TICK_HZ = 250.0
 ESTIMATE_HZ = 50.0  # the estimate error advances at this rate (as in the flight-model simulator)
+TIMING_CHOICES = ("auto", "real", "fast")
+
+
+def resolve_timing(timing: str, response: str) -> str:
+    """"real" or "fast" for a ``timing`` choice: "auto" is fast for the ``ideal`` response and
+    real for every other (realistic, per-autopilot) response. ValueError on an unknown one."""
+    if timing not in TIMING_CHOICES:
+        raise ValueError(f"unknown timing {timing!r}; use auto, real or fast")
+    if timing == "auto":
+        return "fast" if response == "ideal" else "real"
+    return timing
 
 
 class EmulatedVehicle:
@@ -59,6 +70,7 @@ class EmulatedVehicle:
         estimate: str = "auto",
         seed: int = 0,
         truth_log: str | Path | None = None,
+        timing: str = "fast",
     ) -> None:
         """Create and bind the vehicle (raises OSError when a port is taken or the truth log
         cannot be opened, ValueError on bad arguments). ``response``: a name of
@@ -68,9 +80,12 @@ class EmulatedVehicle:
 
         ``estimate``: the estimate-error model (:func:`flightmodel.estimate.estimate_params`;
         ``auto`` = none with the ideal response, the flavour's EKF otherwise); its noise key
-        is ``derive_seed(seed, instance)``. ``truth_log``: JSON-lines ground-truth file."""
+        is ``derive_seed(seed, instance)``. ``truth_log``: JSON-lines ground-truth file.
+        ``timing``: "real", "fast" or "auto" (:func:`resolve_timing`)."""
         if instance < 0:
             raise ValueError("instance must be >= 0")
+        timing = resolve_timing(timing, response)
+        self.timing = timing
         self.instance = instance
         self.sysid = instance + 1
         self.estimate_params = estimate_params(estimate, autopilot, response)
@@ -81,7 +96,8 @@ class EmulatedVehicle:
         self.params = ParamTable.for_autopilot(autopilot, self.sysid)
         self.airframe = Airframe(response=response, autopilot=autopilot,
                                  bias_enu_mps2=response_bias_enu, bias_key=instance)
-        self.autopilot = Autopilot(autopilot, self.params, home_alt_amsl_m=home[2])
+        self.autopilot = Autopilot(autopilot, self.params, home_alt_amsl_m=home[2],
+                                   timing=timing)
         self.endpoint = Endpoint(instance, self.autopilot, self.params, home, gcs_port,
                                  api_target_port, api_bind_port, gcs_bind_port)
         self.truth: TruthLog | None = None

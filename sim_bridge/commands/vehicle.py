@@ -36,6 +36,10 @@ def add_vehicle_options(p: argparse.ArgumentParser) -> None:
                    help="realisation bias of the accel setpoints in m/s^2 (NED): auto = the "
                    "response's seeded per-instance draw (px4_sih: 0.16-0.42 horizontal), none "
                    "= 0, or explicit components")
+    p.add_argument("--timing", default="auto", metavar="auto|real|fast",
+                   help="start-up and switch timing: real = like the real autopilot (PX4 healthy "
+                   "after ~4 s, ArduCopter after ~41 s, real take-off/landing profiles), fast = "
+                   "healthy at once; auto (default) = fast for --response ideal, else real")
     p.add_argument("--gcs-port", default="14550", metavar="P",
                    help="GCS link target port on 127.0.0.1 (default 14550; 0 = no GCS link)")
     p.add_argument("--tick-hz", default="250", metavar="HZ",
@@ -70,6 +74,8 @@ def vehicle_options(args: argparse.Namespace) -> dict:
         raise UserError(f"--response: {args.response!r} unknown; use one of "
                         f"{', '.join(RESPONSES)}")
     bias = parse_response_bias(args.response_bias)
+    if args.timing not in ("auto", "real", "fast"):
+        raise UserError(f"--timing: {args.timing!r} unknown; use auto, real or fast")
     home = DEFAULT_HOME
     if args.home is not None:
         try:
@@ -92,7 +98,8 @@ def vehicle_options(args: argparse.Namespace) -> dict:
     seed = _int(args.seed, "--seed", 0, 999999, "give an integer 0..999999")
     return {"autopilot": args.autopilot, "home": home, "response": args.response,
             "gcs_port": gcs, "tick_hz": tick, "response_bias": bias,
-            "estimate": args.estimate, "seed": seed}
+            "estimate": args.estimate, "seed": seed,
+            "timing": args.timing}
 
 
 def parse_response_bias(text: str) -> tuple[float, float, float] | None:
@@ -168,7 +175,8 @@ def open_vehicles(instances: list[int], opts: dict, homes: list | None = None,
                                             opts["gcs_port"],
                                             response_bias_enu=opts.get("response_bias"),
                                             estimate=opts["estimate"],
-                                            seed=opts["seed"], truth_log=truth))
+                                            seed=opts["seed"], truth_log=truth,
+                                            timing=opts.get("timing", "fast")))
             except OSError as exc:
                 if truth is not None and exc.filename is not None:
                     raise UserError(f"--truth-log: {truth}: cannot write ({exc.strerror}); "
@@ -217,7 +225,7 @@ def run(args: argparse.Namespace) -> int:
     b = vehicles[0].airframe.response_bias_enu_mps2
     bias = f" (bias NED {b[1]:+.2f},{b[0]:+.2f},{-b[2]:+.2f} m/s^2)" if any(b) else ""
     label = (f"vehicle: instance {inst} sysid {inst + 1} {opts['autopilot']} "
-             f"{opts['response']}{bias} estimate {opts['estimate']}: "
+             f"{opts['response']}{bias} estimate {opts['estimate']} timing {vehicles[0].timing}: "
              f"api 127.0.0.1:{14580 + inst} -> 127.0.0.1:{14540 + inst}, "
              f"{gcs}, home {opts['home'][0]:.7f},{opts['home'][1]:.7f},{opts['home'][2]:.1f}")
     sys.stdout.flush()
