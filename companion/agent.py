@@ -13,7 +13,8 @@ overrun of more than one period the schedule restarts from now instead of bursti
    PD to the start point with the law's repulsive terms kept first; failsafe hold / emergency
    from the supervisor; then, on every path, the braking-distance safety filter
    (:func:`companion.formation.safety.safe_command`, with the neighbours' positions and
-   velocities from their state messages, fresh or stale) -> ``set_acceleration_enu``;
+   velocities from their state messages, fresh or stale, and the geofence altitudes as floor
+   and ceiling) -> ``set_acceleration_enu``;
 6. the flight log line (state every step in flying phases, 10 Hz otherwise).
 
 Slow one-shot actions (connect, arm, take-off, offboard start, land, hold) run as separate
@@ -467,6 +468,8 @@ class Agent:
             u = safe_command(
                 u, self.index, known_rel, vel, known_vel, self.c_row,
                 float(self.lim.max_accel_mps2), self.safety,
+                z_m=float(pos[2]), z_min_m=float(self.lim.geofence_min_alt_m),
+                z_max_m=float(self.lim.geofence_max_alt_m),
             )
             try:
                 await link.set_acceleration_enu(u)

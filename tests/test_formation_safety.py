@@ -16,10 +16,12 @@ from companion.formation import Gains, all_control_parts, saturate_parts, simula
 from companion.formation.safety import (
     DEFAULT_SAFETY,
     SafetyParams,
+    altitude_constraints,
     filter_command,
     pair_constraints,
     safe_command,
     safe_commands,
+    vertical_brake_mps2,
 )
 from tests._formation_fixtures import B_MINUS, M_MINUS, M_PLUS, TETRA, tetra
 
@@ -200,3 +202,141 @@ def test_filter_command_random_half_spaces(u, b, amax):
     out = filter_command(u, n, np.maximum(b, -amax), amax)
     assert np.isfinite(out).all()
     assert (np.linalg.norm(out, axis=-1) <= amax * (1 + 1e-9)).all()
+
+
+# ---------------------------------------------------------------- ground and ceiling
+Z_MIN, Z_MAX = 0.5, 40.0
+
+
+def _fly_vertical(z0: float, vz0: float, u_of, steps: int, filtered: bool = True,
+                  dt: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """One agent alone, double integrator at a 50 Hz hold; ``u_of(z, vz)`` the nominal
+    command (3,). Returns (z (steps,), vz (steps,))."""
+    q = np.array([0.0, 0.0, z0])
+    p = np.array([0.0, 0.0, vz0])
+    zs, vs = [], []
+    for _ in range(steps):
+        u = u_of(q[2], p[2])
+        if filtered:
+            u = safe_command(u, 0, np.zeros((1, 3)), p, p[None], np.zeros(1), AMAX,
+                             z_m=q[2], z_min_m=Z_MIN, z_max_m=Z_MAX)
+        q = q + p * dt + 0.5 * u * dt * dt
+        p = p + u * dt
+        zs.append(q[2])
+        vs.append(p[2])
+    return np.array(zs), np.array(vs)
+
+
+def test_agent_diving_at_the_floor_at_3_mps_stops_above_it():
+    """Diving at 3 m/s from 4 m and still commanded down at the limit: unfiltered it goes
+    through the floor within a second; filtered it stops above the floor (within 2 cm of the
+    0.2 m altitude margin: the 50 Hz hold) and stays there."""
+    down = lambda z, vz: np.array([0.0, 0.0, -AMAX])  # noqa: E731
+    z, _ = _fly_vertical(4.0, -3.0, down, 50, filtered=False)
+    assert z.min() < Z_MIN
+    z, vz = _fly_vertical(4.0, -3.0, down, 500)
+    assert z.min() > Z_MIN + DEFAULT_SAFETY.alt_margin_m - 0.02
+    assert abs(vz[-100:]).max() < 0.1 and abs(z[-1] - z[-100]) < 0.01
+
+
+def test_ceiling_stops_a_climb():
+    up = lambda z, vz: np.array([1.0, 0.0, AMAX])  # noqa: E731
+    z, _ = _fly_vertical(36.0, 3.0, up, 500)
+    assert z.max() < Z_MAX - DEFAULT_SAFETY.alt_margin_m + 0.02
+
+
+def test_formation_target_below_the_floor_is_not_followed_below_it():
+    """Vectorised over (runs, agents, 3): a PD to targets 1.5 m BELOW the floor (a formation
+    whose lowest vertex is under the ground). Every agent ends at the floor plus margin, never
+    below it; the horizontal part of the command is left alone."""
+    rng = np.random.default_rng(3)
+    runs, n = 8, 4
+    q = np.zeros((runs, n, 3))
+    q[..., :2] = rng.uniform(-20, 20, (runs, n, 2))
+    q[..., 2] = rng.uniform(1.0, 6.0, (runs, n))
+    p = rng.normal(0, 1.0, (runs, n, 3))
+    target = q.copy()
+    target[..., 2] = Z_MIN - 1.5
+    target[..., 0] += 1.0
+    c = np.full((n, n), 0.5)
+    dt, zmin_seen = 0.02, np.inf
+    for _ in range(1000):
+        u = 1.0 * (target - q) - 2.0 * p
+        u *= np.minimum(1.0, AMAX / np.linalg.norm(u, axis=-1, keepdims=True))
+        out = safe_commands(q, p, u, c, AMAX, z_min_m=Z_MIN, z_max_m=Z_MAX)
+        q = q + p * dt + 0.5 * out * dt * dt
+        p = p + out * dt
+        zmin_seen = min(zmin_seen, q[..., 2].min())
+    assert zmin_seen > Z_MIN
+    np.testing.assert_allclose(q[..., 2], Z_MIN + DEFAULT_SAFETY.alt_margin_m, atol=0.03)
+    np.testing.assert_allclose(q[..., 0], target[..., 0], atol=0.05)
+
+
+def test_altitude_limits_inactive_far_from_them():
+    rng = np.random.default_rng(5)
+    for _ in range(100):
+        u = rng.normal(0, 1.5, 3)
+        u *= min(1.0, AMAX / np.linalg.norm(u))
+        vel = rng.normal(0, 2.0, 3)
+        out = safe_command(u, 0, np.zeros((1, 3)), vel, vel[None], np.zeros(1), AMAX,
+                           z_m=rng.uniform(8.0, 30.0), z_min_m=Z_MIN, z_max_m=Z_MAX)
+        np.testing.assert_array_equal(out, u)
+
+
+def test_ground_wins_over_a_pair_pushing_down():
+    """Agent 0 sits at its floor band; agent 1 comes down on it from 0.9 m above at 2 m/s: the
+    pair constraint asks agent 0 to go down, the floor forbids it. The floor wins (no downward
+    acceleration), the command stays within the limit, and it moves sideways if told to."""
+    rel = np.array([[0.0, 0, 0], [0.0, 0.0, 0.9]])
+    vel = np.array([[0.0, 0, 0], [0.0, 0.0, -2.0]])
+    u = np.array([1.0, 0.0, -3.0])
+    out = safe_command(u, 0, rel, vel[0], vel, np.array([0.0, 0.5]), AMAX,
+                       z_m=Z_MIN + 0.1, z_min_m=Z_MIN)
+    assert out[2] >= -1e-9
+    assert np.linalg.norm(out) <= AMAX * (1 + 1e-9)
+    assert out[0] > 0.5
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    u=arrays(np.float64, 3, elements=st.floats(-1e3, 1e3)),
+    rel=arrays(np.float64, (4, 3), elements=st.floats(-3, 3) | st.just(np.nan)),
+    vel=arrays(np.float64, (4, 3), elements=st.floats(-10, 10) | st.just(np.nan)),
+    own=_vec,
+    z=st.floats(-5.0, 50.0),
+    amax=st.floats(0.1, 20.0),
+)
+def test_output_never_violates_the_altitude_barrier(u, rel, vel, own, z, amax):
+    """Whatever the pairs ask: the output satisfies the floor and ceiling conditions
+    n . a <= b (h' >= -gamma h while closing, no push towards a limit inside the band) and
+    the limit; the vectorised form gives the same result."""
+    c = np.full(4, 0.5)
+    out = safe_command(u, 0, rel, own, vel, c, amax, z_m=z, z_min_m=Z_MIN, z_max_m=Z_MAX)
+    n, b = altitude_constraints(np.array(z), np.array(own[2]), Z_MIN, Z_MAX, amax)
+    assert np.all(n @ out <= b + 1e-9), (n @ out, b)
+    assert np.linalg.norm(out) <= amax * (1 + 1e-9)
+    q = np.where(np.isfinite(rel), rel, 1e3)  # unknown rows: far away
+    q = q + np.array([0.0, 0.0, z])
+    q[0] = [0.0, 0.0, z]
+    p = np.nan_to_num(vel)
+    p[0] = own
+    uu = np.zeros((4, 3))
+    uu[0] = u
+    many = safe_commands(q, p, uu, np.full((4, 4), 0.5), amax, z_min_m=Z_MIN, z_max_m=Z_MAX)
+    assert np.all(n @ many[0] <= b + 1e-9)
+
+
+def test_altitude_constraint_values():
+    """Floor: descending at v, b = a_z (gamma h / v - 1) (full allowance), floored at -max, with
+    a_z = 0.5 * min(max, 0.3 g); inside the band at rest b = 0; far up and climbing: no floor,
+    a loose ceiling."""
+    prm = SafetyParams()
+    a_z = 0.5 * min(AMAX, 0.3 * 9.80665)
+    assert vertical_brake_mps2(AMAX) == pytest.approx(a_z)
+    n, b = altitude_constraints(np.array([5.0, 0.6, 10.0]), np.array([-2.0, 0.0, 1.0]),
+                                Z_MIN, Z_MAX, AMAX, prm)
+    h = 5.0 - Z_MIN - prm.alt_margin_m - 4.0 / (2 * a_z)
+    assert b[0, 0] == pytest.approx(a_z * (prm.gamma_per_s * h / 2.0 - 1.0))
+    assert b[1, 0] == 0.0 and np.isinf(b[1, 1])
+    assert np.isinf(b[2, 0]) and b[2, 1] > AMAX  # climbing far below the ceiling: not binding
+    np.testing.assert_array_equal(n[0], [[0, 0, -1.0], [0, 0, 1.0]])

@@ -30,6 +30,33 @@ paper's behaviour is reproduced wherever no limit binds. If the constraints conf
 squeezed between several fast neighbours) the result is the best compromise the rounds reach,
 always finite and within the limit.
 
+**Ground and ceiling** (also OURS): the same braking-distance barrier on the agent's own
+altitude z (mission ENU m) against a floor ``z_min`` and a ceiling ``z_max`` (the mission's
+``limits.geofence_min_alt_m`` / ``geofence_max_alt_m``):
+
+- floor: descent speed v = -z', gap g = z - z_min - alt_margin; ceiling: v = z',
+  g = z_max - alt_margin - z;
+- a_z = brake_fraction * min(max_accel, VERTICAL_ACCEL_CAP_MPS2): the vertical deceleration the
+  agent can guarantee. The cap (0.3 g) is the gravity-side limit: braking a descent needs
+  thrust above hover, and a multicopter with a thrust-to-weight ratio of 1.3 or more always
+  has 0.3 g of it (PX4's MPC_ACC_UP_MAX default is 4 m/s^2, MPC_ACC_DOWN_MAX 3 m/s^2);
+- h = g - max(v, 0)^2 / (2 a_z); for v > 0 keep h' >= -gamma h, i.e. n . a <= B with
+  n = (0, 0, -1) (floor) or (0, 0, +1) (ceiling) and B = a_z (gamma h / v - 1), floored at
+  -max_accel. The agent alone is responsible (a floor does not brake), so it takes the FULL
+  allowance, not half as for a pair;
+- inside the margin band (g < 0) and not moving towards the limit (v <= 0):
+  n . a <= gamma (-v) (v' <= -gamma v: the speed may decay towards 0 but never turns towards the
+  limit), so a command that points at the floor cannot start a descent there.
+
+Priority: pairs and altitude limits are all hard constraints of the same projection. If they
+conflict (a pair above pushing an agent down while it is at its floor) the altitude limit
+WINS: after the rounds, a result that breaks an altitude constraint is projected exactly onto
+that constraint and the ball (always feasible: |B| <= max_accel), and the pair constraint is
+met only as far as what is left allows; the other agent of the pair runs the same filter and
+brakes by itself (its own half plus the slack). The ground is certain; the pair's partner can act.
+Floor and ceiling conflict only if the band is narrower than two margins or a climb is too
+fast for the budget from under the floor; then the floor wins (it is enforced last).
+
 Inputs it needs beyond the paper's law: the neighbours' velocities (the law itself uses only
 relative positions and own velocity). The companion has them in the Zenoh state messages
 (``AgentState.vel_enu_mps``); an unknown neighbour velocity (NaN) is taken as zero, i.e. the
@@ -46,6 +73,10 @@ import numpy as np
 from .law import SEPARATION_AXIS
 
 _TINY = 1e-12
+G_MPS2 = 9.80665
+VERTICAL_ACCEL_CAP_MPS2 = 0.3 * G_MPS2  # gravity-side limit of the vertical braking (see above)
+_DOWN = np.array([0.0, 0.0, -1.0])
+_UP = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
@@ -58,6 +89,7 @@ class SafetyParams:
     formation law and to the other pairs); in (0, 1].
     gamma_per_s: CBF rate (1/s): how fast h may decay towards 0; gamma * control period << 1.
     rounds: Dykstra rounds (bound on the work per call); tolerance_mps2: early-exit change.
+    alt_margin_m: clearance kept above the floor and below the ceiling (m).
     """
 
     margin_m: float = 0.1
@@ -65,12 +97,15 @@ class SafetyParams:
     gamma_per_s: float = 5.0
     rounds: int = 40
     tolerance_mps2: float = 1e-9
+    alt_margin_m: float = 0.2
 
     def __post_init__(self) -> None:
         if not 0.0 < self.brake_fraction <= 1.0:
             raise ValueError(f"brake_fraction {self.brake_fraction}: use a value in (0, 1]")
         if self.margin_m < 0.0 or self.gamma_per_s <= 0.0 or self.rounds < 1:
             raise ValueError("margin_m >= 0, gamma_per_s > 0 and rounds >= 1 are required")
+        if not self.alt_margin_m >= 0.0:
+            raise ValueError(f"alt_margin_m {self.alt_margin_m}: use a value >= 0")
 
 
 DEFAULT_SAFETY = SafetyParams()
@@ -116,6 +151,77 @@ def pair_constraints(
     b = np.maximum(b, -amax)
     b = np.where(closing & np.isfinite(b), b, np.inf)
     return n, b
+
+
+def vertical_brake_mps2(max_accel_mps2: float, params: SafetyParams = DEFAULT_SAFETY) -> float:
+    """a_z (m/s^2): the vertical deceleration the altitude barrier counts on (module docstring)."""
+    return params.brake_fraction * min(float(max_accel_mps2), VERTICAL_ACCEL_CAP_MPS2)
+
+
+def altitude_constraints(
+    z_m: np.ndarray,
+    vz_mps: np.ndarray,
+    z_min_m: np.ndarray | float,
+    z_max_m: np.ndarray | float,
+    max_accel_mps2: float,
+    params: SafetyParams = DEFAULT_SAFETY,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Floor and ceiling as half-spaces n . a <= b on one agent's acceleration (ENU m/s^2).
+
+    ``z_m``, ``vz_mps`` (...): the agent's altitude (ENU z, m) and vertical speed (m/s, + up);
+    ``z_min_m``, ``z_max_m`` (broadcastable to ``z_m``): floor and ceiling (m); -inf / +inf (or
+    any non-finite value, or a non-finite z) = no constraint. Returns (n (..., 2, 3): (0, 0, -1)
+    for the floor, (0, 0, +1) for the ceiling; b (..., 2) m/s^2, +inf where inactive).
+    """
+    z = np.asarray(z_m, float)
+    vz = np.nan_to_num(np.asarray(vz_mps, float), nan=0.0, posinf=0.0, neginf=0.0)
+    zlo = np.broadcast_to(np.asarray(z_min_m, float), z.shape)
+    zhi = np.broadcast_to(np.asarray(z_max_m, float), z.shape)
+    amax = float(max_accel_mps2)
+    a_z = vertical_brake_mps2(amax, params)
+    bs = []
+    for v, gap in ((-vz, z - zlo - params.alt_margin_m), (vz, zhi - params.alt_margin_m - z)):
+        ok = np.isfinite(gap)
+        vp = np.maximum(v, 0.0)
+        h = gap - vp * vp / (2.0 * a_z)
+        closing = ok & (v > 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            big_b = a_z * (params.gamma_per_s * h / np.where(closing, v, 1.0) - 1.0)
+        b = np.where(closing, np.maximum(big_b, -amax), np.inf)
+        # inside the band, not closing: v' <= gamma (-v), so v never turns towards the limit
+        band = np.maximum(-v, 0.0) * params.gamma_per_s
+        b = np.where(ok & ~closing & (gap < 0.0), band, b)
+        bs.append(np.where(np.isfinite(b) | ~ok, b, np.inf))
+    b = np.stack(bs, axis=-1)
+    n = np.broadcast_to(np.stack([_DOWN, _UP]), z.shape + (2, 3))
+    return n, b
+
+
+def _enforce_hard(
+    u: np.ndarray, normals: np.ndarray, bounds: np.ndarray, amax: float
+) -> np.ndarray:
+    """Exact projection of each row of ``u`` (..., 3) that breaks one of the hard half-spaces
+    ``normals`` (..., K, 3) . a <= ``bounds`` (..., K) onto that half-space and the ball
+    |a| <= amax (the plane's disc when it binds), the last ones first: if two conflict, the
+    first (the floor) wins."""
+    x = np.array(u, dtype=float)
+    for k in reversed(range(normals.shape[-2])):  # the first one (the floor) last: it wins
+        nk = normals[..., k, :]
+        bk = bounds[..., k]
+        over = np.einsum("...c,...c->...", nk, x) - bk
+        bad = over > 1e-12
+        if not bad.any():
+            continue
+        on_plane = x - np.where(bad, over, 0.0)[..., None] * nk
+        # clip the in-plane part so that the point stays in the ball
+        bk_f = np.where(bad, bk, 0.0)
+        t = on_plane - bk_f[..., None] * nk
+        tn = np.sqrt(np.einsum("...c,...c->...", t, t))
+        room = np.sqrt(np.maximum(amax * amax - bk_f * bk_f, 0.0))
+        scale = np.minimum(1.0, room / np.where(tn > 0.0, tn, 1.0))
+        proj = bk_f[..., None] * nk + scale[..., None] * t
+        x = np.where(bad[..., None], proj, x)
+    return x
 
 
 def filter_command(
@@ -178,16 +284,26 @@ def safe_command(
     collision_distance_m: np.ndarray,
     max_accel_mps2: float,
     params: SafetyParams = DEFAULT_SAFETY,
+    *,
+    z_m: float = math.nan,
+    z_min_m: float = -math.inf,
+    z_max_m: float = math.inf,
 ) -> np.ndarray:
     """What agent index ``i`` sends: its command ``u`` (3,) ENU m/s^2 after the safety filter.
 
     ``rel_pos_m`` (N, 3): row j = q_j - q_i (ENU m), NaN = unknown (no constraint), row i
     ignored; ``own_vel_mps`` (3,) ENU m/s; ``nbr_vel_mps`` (N, 3): each agent's ENU velocity
     (m/s) as last received, NaN = unknown (taken as 0); ``collision_distance_m`` (N,) c_ij.
+    ``z_m``: own altitude (ENU z, m; NaN = unknown: no altitude constraint); ``z_min_m`` /
+    ``z_max_m``: floor and ceiling (m, +-inf = none), kept with ``params.alt_margin_m``.
     Returns (3,) with |result| <= max_accel_mps2; equal to ``u`` when no constraint binds.
     """
+    na, ba = altitude_constraints(
+        np.asarray(z_m, float), np.asarray(own_vel_mps, float)[2], z_min_m, z_max_m,
+        max_accel_mps2, params,
+    )
     if _inactive(u_mps2, i, rel_pos_m, own_vel_mps, nbr_vel_mps, collision_distance_m,
-                 max_accel_mps2, params):
+                 max_accel_mps2, params, ba):
         return np.array(u_mps2, dtype=float)
     rel = np.array(rel_pos_m, dtype=float)
     n_ag = len(rel)
@@ -198,21 +314,28 @@ def safe_command(
     n, b = pair_constraints(
         rel, vj - vi, np.asarray(collision_distance_m, float), max_accel_mps2, params, sign
     )
-    return filter_command(u_mps2, n, b, max_accel_mps2, params)
+    out = filter_command(
+        u_mps2, np.concatenate([n, na]), np.concatenate([b, ba]), max_accel_mps2, params
+    )
+    return _enforce_hard(out, na, ba, float(max_accel_mps2))
 
 
 def _fin(x: float) -> float:
     return x if math.isfinite(x) else 0.0
 
 
-def _inactive(u, i, rel_pos_m, own_vel_mps, nbr_vel_mps, c_row, amax, params) -> bool:
+def _inactive(u, i, rel_pos_m, own_vel_mps, nbr_vel_mps, c_row, amax, params, alt_b) -> bool:
     """Scalar fast path of :func:`safe_command`: True if ``u`` is finite, within the limit and
-    satisfies every pair's constraint (the same test as :func:`filter_command`)."""
+    satisfies every pair's and the altitude constraints (the same test as
+    :func:`filter_command`); ``alt_b`` (2,): floor and ceiling bounds."""
     ux, uy, uz = (float(v) for v in u)
     amax = float(amax)
     if not (math.isfinite(ux) and math.isfinite(uy) and math.isfinite(uz)):
         return False
     if ux * ux + uy * uy + uz * uz > amax * amax:
+        return False
+    b_lo, b_hi = (float(v) for v in alt_b)
+    if -uz - b_lo > 1e-12 or uz - b_hi > 1e-12:
         return False
     a_b = params.brake_fraction * amax
     vi = [_fin(float(v)) for v in own_vel_mps]
@@ -246,10 +369,13 @@ def safe_commands(
     collision_distance_m: np.ndarray,
     max_accel_mps2: float,
     params: SafetyParams = DEFAULT_SAFETY,
+    z_min_m: np.ndarray | float = -math.inf,
+    z_max_m: np.ndarray | float = math.inf,
 ) -> np.ndarray:
     """Vectorised :func:`safe_command` for every agent with exact states: ``q_m``, ``p_mps``,
     ``u_mps2`` (..., N, 3) ENU m, m/s, m/s^2 (leading axes = runs); ``collision_distance_m``
-    (N, N) c_ij. Returns the filtered commands (..., N, 3)."""
+    (N, N) c_ij; ``z_min_m`` / ``z_max_m``: floor and ceiling (m, ENU z), scalars or
+    broadcastable to (..., N) (+-inf = none). Returns the filtered commands (..., N, 3)."""
     q = np.asarray(q_m, float)
     p = np.asarray(p_mps, float)
     n_ag = q.shape[-2]
@@ -259,4 +385,9 @@ def safe_commands(
     c[np.eye(n_ag, dtype=bool)] = np.nan  # no constraint on itself
     sign = np.where(np.arange(n_ag)[None, :] > np.arange(n_ag)[:, None], 1.0, -1.0)
     n, b = pair_constraints(x, w, c, max_accel_mps2, params, sign)
-    return filter_command(u_mps2, n, b, max_accel_mps2, params)
+    na, ba = altitude_constraints(q[..., 2], p[..., 2], z_min_m, z_max_m, max_accel_mps2, params)
+    if not np.isfinite(ba).any():  # no altitude limit binds anywhere: the pairs alone
+        return filter_command(u_mps2, n, b, max_accel_mps2, params)
+    n_all = np.concatenate([np.broadcast_to(n, b.shape + (3,)), na], axis=-2)
+    out = filter_command(u_mps2, n_all, np.concatenate([b, ba], axis=-1), max_accel_mps2, params)
+    return _enforce_hard(out, na, ba, float(max_accel_mps2))
