@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from companion import guidance
+from companion.convergence import ConvergenceRule, ConvergenceTracker
 from companion.flightlog import FlightLog
 from companion.formation.safety import DEFAULT_SAFETY, SafetyParams, safe_command
 from companion.phases import (
@@ -121,6 +122,7 @@ class Agent:
         self.log = FlightLog(log_dir, self.agent_id)
         self._link = link
         self._mesh = mesh
+        self.convergence = ConvergenceTracker(ConvergenceRule.from_phases(mission.phases))
         self.timeouts = PhaseTimeouts.from_mission(mission)
         self.machine = PhaseMachine(self.agent_id, self.ids, self.timeouts)
         self.supervisor = Supervisor(
@@ -398,13 +400,16 @@ class Agent:
         conv_d = conv_v = None
         own_conv = False
         if rel is not None and self.phase in (Phase.FORMATION, Phase.HOLD):
-            own_conv, conv_d, conv_v = guidance.own_convergence(
+            _, conv_d, conv_v = guidance.own_convergence(
                 self.spec,
                 self.index,
                 rel,
                 float(self.ph.converged_distance_tol),
                 float(self.ph.converged_volume_tol),
             )
+            own_conv = self.convergence.update(t0, *guidance.own_errors(self.spec, self.index, rel))
+        else:
+            self.convergence.reset()
         if own_conv:
             health |= Health.CONVERGED
         converged[self.agent_id] = own_conv

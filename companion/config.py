@@ -133,6 +133,9 @@ class PhasesSection(_Section):
     hold_s: float = Field(5.0, ge=0.0, le=3600.0)
     converged_distance_tol: float = Field(0.01, gt=0.0, le=0.5)
     converged_volume_tol: float = Field(0.02, gt=0.0, le=0.5)
+    converged_distance_tol_m: float = Field(0.3, ge=0.0, le=100.0)
+    converged_volume_tol_m: float = Field(0.3, ge=0.0, le=100.0)
+    converged_filter_s: float = Field(1.0, ge=0.0, le=60.0)
     land_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
 
 

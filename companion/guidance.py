@@ -5,6 +5,7 @@
 - :func:`emergency_accel`: repulsion pushed to the acceleration limit, damping in what is left.
 - :func:`obstacle_repulsion`: psi-like repulsion from fixed points (lost agents' last positions).
 - :func:`min_margin_m`: min over agents of r_ij - c_ij from this agent's view.
+- :func:`own_errors`: raw errors of this agent's edges and volume tuples.
 - :func:`own_convergence`: this agent's edges and volume tuples within tolerance.
 """
 
@@ -119,40 +120,61 @@ def signed_volume(q: np.ndarray) -> float:
     return float(np.dot(q[1] - q[0], np.cross(q[2] - q[0], q[3] - q[0])) / 6.0)
 
 
+def own_errors(
+    spec, i: int, rel_pos_m: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Raw errors of agent i's own edges and volume tuples, from its view ``rel_pos_m`` (N, 3)
+    (row j = q_j - q_i, ENU m; NaN = unknown).
+
+    Returns (r - d (E_i,) m, d (E_i,) m, alpha - alpha* (L_i,) m^3, alpha* (L_i,) m^3,
+    g (L_i,) m^2 = max_k |d alpha / d q_k|); unknown positions give NaN errors."""
+    from companion.convergence import volume_gradient_m2
+
+    rel = np.array(rel_pos_m, float)
+    rel[i] = 0.0
+    d_err, d_des = [], []
+    for e, (a, b) in enumerate(spec.edges):
+        if i not in (a, b):
+            continue
+        j = b if a == i else a
+        d = float(spec.distances_m[e])
+        d_err.append(float(np.linalg.norm(rel[j])) - d)
+        d_des.append(d)
+    v_err, v_des, grad = [], [], []
+    for s in spec.tuples_of(i):
+        q = rel[spec.volumes[s]]
+        target = float(spec.volumes_m3[s])
+        v_err.append(signed_volume(q) - target)
+        v_des.append(target)
+        grad.append(float(volume_gradient_m2(q)))
+    return tuple(np.array(x, float) for x in (d_err, d_des, v_err, v_des, grad))  # type: ignore
+
+
 def own_convergence(
     spec,
     i: int,
     rel_pos_m: np.ndarray,
     distance_tol: float,
     volume_tol: float,
+    distance_tol_m: float = 0.0,
+    volume_tol_m: float = 0.0,
 ) -> tuple[bool, float, float]:
-    """Whether agent i's own edges and volume tuples are within tolerance.
+    """Whether agent i's own edges and volume tuples are within tolerance (one sample).
 
-    Returns (converged, max relative distance error, max relative volume error). An edge
-    (i, j) is within tolerance if | |r_ij| - d_ij | <= distance_tol * d_ij; a tuple containing
-    i if |alpha - alpha*| <= volume_tol * |alpha*| and sign(alpha) = sign(alpha*). Unknown rows
-    (NaN) make it not converged."""
-    rel = np.array(rel_pos_m, float)
-    rel[i] = 0.0
-    d_err = 0.0
-    for e, (a, b) in enumerate(spec.edges):
-        if i not in (a, b):
-            continue
-        j = b if a == i else a
-        r = float(np.linalg.norm(rel[j]))
-        d = float(spec.distances_m[e])
-        if not math.isfinite(r):
-            return False, math.inf, math.inf
-        d_err = max(d_err, abs(r - d) / d)
-    v_err = 0.0
-    ok_sign = True
-    for s in spec.tuples_of(i):
-        idx = spec.volumes[s]
-        q = rel[idx]
-        if not np.all(np.isfinite(q)):
-            return False, d_err, math.inf
-        alpha = signed_volume(q)
-        target = float(spec.volumes_m3[s])
-        v_err = max(v_err, abs(alpha - target) / max(abs(target), 1e-12))
-        ok_sign = ok_sign and (np.sign(alpha) == np.sign(target))
-    return (d_err <= distance_tol and v_err <= volume_tol and ok_sign), d_err, v_err
+    Returns (converged, max relative distance error, max relative volume error). The rule is
+    :mod:`companion.convergence` on this one sample (no filter, no hysteresis): an edge (i, j)
+    is within tolerance if | |r_ij| - d_ij | <= max(distance_tol_m, distance_tol * d_ij); a
+    tuple containing i if |alpha - alpha*| <= max(volume_tol_m * g, volume_tol * |alpha*|) and
+    sign(alpha) = sign(alpha*). Unknown rows (NaN) make it not converged. (The agent loop
+    judges the time-filtered errors with :class:`companion.convergence.ConvergenceTracker`.)"""
+    from companion.convergence import ConvergenceRule, within
+
+    e, d, v, a, g = own_errors(spec, i, rel_pos_m)
+    if not np.all(np.isfinite(e)):
+        return False, math.inf, math.inf
+    d_rel = float(np.max(np.abs(e) / d)) if e.size else 0.0
+    if not np.all(np.isfinite(v)):
+        return False, d_rel, math.inf
+    v_rel = float(np.max(np.abs(v) / np.maximum(np.abs(a), 1e-12))) if v.size else 0.0
+    rule = ConvergenceRule(distance_tol, volume_tol, distance_tol_m, volume_tol_m, 0.0, 1.0)
+    return bool(within(rule, e, d, v, a, g)), d_rel, v_rel

@@ -638,6 +638,8 @@ def make_report(
     extra: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], list[Path]]:
     """Build report.json (and the plots) from the logs in ``out_dir``."""
+    from companion.convergence import ConvergenceRule
+
     dt = min(0.02, 1.0 / float(mission.mission.rate_hz))
     run = rpt.load_run(out_dir, geometry, dt_s=dt)
     report = rpt.build_report(
@@ -646,6 +648,7 @@ def make_report(
         autopilot=autopilot,
         distance_tol=mission.phases.converged_distance_tol,
         volume_tol=mission.phases.converged_volume_tol,
+        rule=ConvergenceRule.from_phases(mission.phases),
         exit_codes=exit_codes,
         failure_reason=failure_reason,
         extra=extra,

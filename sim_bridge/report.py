@@ -131,16 +131,31 @@ def within_tolerance(
     geometry: Geometry,
     distance_tol: float,
     volume_tol: float,
+    distance_tol_m: float = 0.0,
+    volume_tol_m: float = 0.0,
+    gradients_m2: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Per sample: every edge within ``distance_tol * d_ij`` of d_ij and every volume within
-    ``volume_tol * |alpha*|`` of alpha* with alpha*'s sign. (T, E), (T, L) -> (T,) bool."""
-    d = geometry.distances_m
-    ok = np.all(np.abs(lengths_m - d) <= distance_tol * d, axis=-1)
-    if geometry.volumes_m3.size:
-        a = geometry.volumes_m3
-        ok &= np.all(np.abs(volumes_m3 - a) <= volume_tol * np.abs(a), axis=-1)
-        ok &= np.all(np.sign(volumes_m3) == np.sign(a), axis=-1)
-    return ok
+    """Per sample (no filter): every edge within max(``distance_tol_m``, ``distance_tol *
+    d_ij``) of d_ij and every volume within max(``volume_tol_m * g``, ``volume_tol *
+    |alpha*|``) of alpha* with alpha*'s sign (the rule of :mod:`companion.convergence`; ``g``
+    (T, L) m^2 from :func:`volume_gradients`, needed when ``volume_tol_m`` > 0).
+    (T, E), (T, L) -> (T,) bool."""
+    from companion.convergence import ConvergenceRule, within
+
+    rule = ConvergenceRule(distance_tol, volume_tol, distance_tol_m, volume_tol_m, 0.0, 1.0)
+    vols = np.asarray(volumes_m3, float)
+    g = np.zeros(vols.shape) if gradients_m2 is None else gradients_m2
+    return within(rule, np.asarray(lengths_m, float) - geometry.distances_m, geometry.distances_m,
+                  vols - geometry.volumes_m3, geometry.volumes_m3, g)
+
+
+def volume_gradients(q: np.ndarray, tuples: np.ndarray) -> np.ndarray:
+    """g = max_k |d alpha / d q_k| (m^2) of ordered ``tuples`` (L, 4) for positions ``q``
+    (..., N, 3) ENU m -> (..., L) (see :func:`companion.convergence.volume_gradient_m2`)."""
+    from companion.convergence import volume_gradient_m2
+
+    t = np.asarray(tuples, dtype=int).reshape(-1, 4)
+    return volume_gradient_m2(np.asarray(q, dtype=float)[..., t, :])
 
 
 def convergence(t_s: np.ndarray, ok: np.ndarray) -> float | None:
@@ -172,19 +187,29 @@ def formation_metrics(
     geometry: Geometry,
     distance_tol: float = 0.01,
     volume_tol: float = 0.02,
+    rule: Any = None,
 ) -> FormationMetrics:
     """Convergence and final errors over a formation window: ``t_s`` (T,), ``q`` (T, N, 3) ENU m.
 
-    Converged: from some sample on, through the window's end, every edge is within
+    Converged: from some sample on, through the window's end, the CONVERGED state of ``rule``
+    (a :class:`companion.convergence.ConvergenceRule`: tolerances, filtered errors,
+    hysteresis; the companion's own definition) holds. Without ``rule``: every edge within
     ``distance_tol`` (fraction of d_ij) and every volume within ``volume_tol`` (fraction of
-    |alpha*|) with the right sign. Final errors are taken at the last sample of the window.
+    |alpha*|) with the right sign at each sample. Final errors are taken at the last sample.
     """
+    from companion.convergence import ConvergenceRule, converged_series
+
     m = FormationMetrics()
     if len(t_s) == 0:
         return m
+    if rule is None:
+        rule = ConvergenceRule.relative(distance_tol, volume_tol)
     lengths = edge_lengths(q, geometry.edges)
     vols = signed_volumes(q, geometry.volumes)
-    ok = within_tolerance(lengths, vols, geometry, distance_tol, volume_tol)
+    ok = converged_series(
+        rule, t_s, lengths - geometry.distances_m, geometry.distances_m,
+        vols - geometry.volumes_m3, geometry.volumes_m3, volume_gradients(q, geometry.volumes),
+    )
     tc = convergence(t_s, ok)
     m.converged = tc is not None
     m.convergence_time_s = tc
@@ -409,8 +434,12 @@ def build_report(
     exit_codes: dict[int, int | None] | None = None,
     failure_reason: str | None = None,
     extra: dict[str, Any] | None = None,
+    rule: Any = None,
 ) -> dict[str, Any]:
     """The ``report.json`` dictionary of a run.
+
+    ``rule``: the mission's :class:`companion.convergence.ConvergenceRule` (None: relative
+    ``distance_tol`` / ``volume_tol`` only, unfiltered); its fields go into the report.
 
     ``exit_codes`` maps agent id -> companion exit status (None: killed / unknown);
     ``failure_reason`` is the launcher's own reason (timeout, interrupted, a process failed).
@@ -421,7 +450,7 @@ def build_report(
     fm = FormationMetrics()
     if run.window is not None and len(run.t):
         sel = (run.t >= run.window[0]) & (run.t <= run.window[1])
-        fm = formation_metrics(run.t[sel], run.q[sel], g, distance_tol, volume_tol)
+        fm = formation_metrics(run.t[sel], run.q[sel], g, distance_tol, volume_tol, rule)
     margins = pair_margins(run.q, g.collision_m) if len(run.t) else np.zeros(0)
     min_margin = float(np.min(margins)) if margins.size else None
     agents = {str(log.agent): agent_figures(log) for log in run.logs}
@@ -453,12 +482,24 @@ def build_report(
         "formation_duration_s": fm.formation_duration_s,
         "distance_tolerance": distance_tol,
         "volume_tolerance": volume_tol,
+        **_rule_fields(rule, distance_tol, volume_tol),
         "flight_duration_s": float(run.t[-1] - run.t[0]) if len(run.t) else None,
         "per_agent": agents,
     }
     if extra:
         report.update(extra)
     return report
+
+
+def _rule_fields(rule: Any, distance_tol: float, volume_tol: float) -> dict[str, Any]:
+    """report.json fields naming the convergence criterion (see companion.convergence)."""
+    from companion.convergence import ConvergenceRule
+
+    used = rule if rule is not None else ConvergenceRule.relative(distance_tol, volume_tol)
+    out = used.report_fields()
+    out.pop("distance_tolerance")
+    out.pop("volume_tolerance")
+    return out
 
 
 def _first_failure(

@@ -100,6 +100,9 @@ def test_minimal_mission_defaults_and_layout() -> None:
     assert m.controller.k_v == 2.0 and m.controller.volume_potential == "quadratic"
     assert m.limits.max_accel_mps2 == 4.0 and m.limits.geofence_max_alt_m == 40.0
     assert m.phases.converged_distance_tol == 0.01 and m.phases.hold_s == 5.0
+    assert m.phases.converged_volume_tol == 0.02
+    assert m.phases.converged_distance_tol_m == 0.3 and m.phases.converged_volume_tol_m == 0.3
+    assert m.phases.converged_filter_s == 1.0
     assert m.motion.velocity_mps == [0.0, 0.0, 0.0]
     assert m.transport.base_port == 7447 and m.transport.mode == "peer"
     assert m.vehicle.autopilot == "px4" and m.vehicle.response == "ideal"
@@ -198,6 +201,11 @@ def test_toml_syntax_error_has_line_and_column(tmp_path: Path) -> None:
          "0 < k_a <= 100"),
         (before("[limits]\nmax_accel_mps2 = -1"), "m.toml: limits.max_accel_mps2: -1 is out of "
          "range"),
+        (before("[phases]\nconverged_distance_tol_m = -0.1"),
+         "m.toml: phases.converged_distance_tol_m: -0.1 is out of range; use "
+         "0 <= converged_distance_tol_m <= 100"),
+        (before("[phases]\nconverged_filter_s = 100"),
+         "m.toml: phases.converged_filter_s: 100 is out of range"),
         (MINIMAL.replace('name = "mini"', 'name = "mini"\nduration_s = inf'),
          "m.toml: mission.duration_s: inf is not a finite number"),
         (before('[controller]\nvolume_potential = "huber"'), "m.toml: controller."

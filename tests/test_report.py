@@ -338,3 +338,42 @@ def test_plots_are_written(tmp_path: Path) -> None:
     names = sorted(p.name for p in paths)
     assert names == ["distance_errors.png", "margin.png", "trajectories.png", "volumes.png"]
     assert all(p.stat().st_size > 10_000 for p in paths)
+
+
+def test_report_uses_the_mission_convergence_rule(tmp_path: Path) -> None:
+    """A formation that stands 0.15 m off on one edge and carries GPS-class noise: not
+    converged under the old 1 % rule, converged under the mission's default rule (0.3 m, 1 s
+    filter); report.json names the tolerances and the rule; the companion's tracker on the
+    same samples gives the same verdict."""
+    from companion.convergence import ConvergenceRule, ConvergenceTracker
+
+    g = tetra_geometry()
+    rng = np.random.default_rng(9)
+    t = np.arange(0.0, 20.0, 0.02)
+    target = TETRA.copy()
+    target[3] += [0.0, 0.0, 0.15]
+    q = converging_positions(t, TETRA * 1.5, target, tau=1.5) + rng.normal(0, 0.1, (len(t), 4, 3))
+    old = formation_metrics(t, q, g, 0.01, 0.02)
+    assert not old.converged
+    rule = ConvergenceRule()
+    new = formation_metrics(t, q, g, 0.01, 0.02, rule)
+    assert new.converged and 2.0 < new.convergence_time_s < 10.0
+    tr = ConvergenceTracker(rule)
+    lengths, vols = edge_lengths(q, g.edges), signed_volumes(q, g.volumes)
+    from sim_bridge.report import volume_gradients
+
+    grads = volume_gradients(q, g.volumes)
+    live = [tr.update(t[k], lengths[k] - D, g.distances_m, vols[k] - ALPHA, g.volumes_m3,
+                      grads[k]) for k in range(len(t))]
+    assert live[-1] and convergence(t, np.array(live)) == pytest.approx(new.convergence_time_s)
+
+    write_synthetic_run(tmp_path, TETRA)
+    run = load_run(tmp_path, g)
+    rep = build_report(run, mission="m", autopilot="px4", exit_codes={1: 0, 2: 0, 3: 0, 4: 0},
+                       rule=ConvergenceRule(distance_tol_m=0.25, volume_tol_m=0.2))
+    assert rep["distance_tolerance"] == 0.01 and rep["volume_tolerance"] == 0.02
+    assert rep["distance_tolerance_m"] == 0.25 and rep["volume_tolerance_m"] == 0.2
+    assert rep["convergence_filter_s"] == 1.0 and rep["convergence_exit_factor"] == 2.0
+    assert "max(distance_tolerance_m, distance_tolerance * d)" in rep["convergence_rule"]
+    plain = build_report(run, mission="m", autopilot="px4", exit_codes={1: 0, 2: 0, 3: 0, 4: 0})
+    assert plain["distance_tolerance_m"] == 0.0 and plain["convergence_filter_s"] == 0.0
