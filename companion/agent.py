@@ -11,7 +11,9 @@ overrun of more than one period the schedule restarts from now instead of bursti
 5. the command: FORMATION/HOLD: ``agent_control`` -> ``saturate`` (repulsion first) -> + motion
    reference (added to the damping term, before saturation); GOTO_START/READY: a speed-limited
    PD to the start point with the law's repulsive terms kept first; failsafe hold / emergency
-   from the supervisor; then, on every path, the braking-distance safety filter
+   from the supervisor; LAND (controlled descent): :mod:`companion.landing` through a speed
+   loop, repulsion first, until the autopilot's LAND takes over; then, on every path, the
+   braking-distance safety filter
    (:func:`companion.formation.safety.safe_command`, with the neighbours' positions and
    velocities from their state messages, fresh or stale, and the geofence altitudes as floor
    and ceiling) -> ``set_acceleration_enu``;
@@ -34,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from companion import guidance
+from companion import guidance, landing
 from companion.convergence import ConvergenceRule, ConvergenceTracker
 from companion.flightlog import FlightLog
 from companion.formation.safety import DEFAULT_SAFETY, SafetyParams, safe_command
@@ -123,6 +125,7 @@ class Agent:
         self._link = link
         self._mesh = mesh
         self.convergence = ConvergenceTracker(ConvergenceRule.from_phases(mission.phases))
+        self.landing = landing.LandingParams.from_phases(mission.phases)
         self.timeouts = PhaseTimeouts.from_mission(mission)
         self.machine = PhaseMachine(self.agent_id, self.ids, self.timeouts)
         self.supervisor = Supervisor(
@@ -468,13 +471,22 @@ class Agent:
                     except Exception:  # noqa: BLE001 - link may be gone
                         pass
                 self._offboard_ok = False
-        elif flying and self._offboard_ok and terms is not None and pos is not None:
-            u = self._command(step.control, sv, terms, rel, pos, vel, closest)
+        elif step.control == Control.LAND and not (
+            self._offboard_ok and terms is not None and pos is not None
+        ):
+            self._events.append("descent_fault")  # next step: plain LAND
+        elif (flying or step.control == Control.LAND) and self._offboard_ok \
+                and terms is not None and pos is not None:
+            z_min = float(self.lim.geofence_min_alt_m)
+            if step.control == Control.LAND:
+                u = self._descent_command(terms, pos, vel, peer_info, link)
+                z_min = float(self.spawn[2])  # the ground: the descent goes below the fence
+            else:
+                u = self._command(step.control, sv, terms, rel, pos, vel, closest)
             u = safe_command(
                 u, self.index, known_rel, vel, known_vel, self.c_row,
                 float(self.lim.max_accel_mps2), self.safety,
-                z_m=float(pos[2]), z_min_m=float(self.lim.geofence_min_alt_m),
-                z_max_m=float(self.lim.geofence_max_alt_m),
+                z_m=float(pos[2]), z_min_m=z_min, z_max_m=float(self.lim.geofence_max_alt_m),
             )
             try:
                 await link.set_acceleration_enu(u)
@@ -523,6 +535,28 @@ class Agent:
                     mesh.publish(mesh.next_state(pos, vel, self.phase, health))
             return bool(step.ok), step.reason or self.phase.name
         return None
+
+    def _descent_command(
+        self, terms: Any, pos: np.ndarray, vel: np.ndarray, peers: dict, link: Any
+    ) -> np.ndarray:
+        """LAND, controlled descent (:mod:`companion.landing`): the descent velocity through
+        the speed loop, the law's repulsion first. Reports ``descent_done`` when low and clear,
+        ``descent_fault`` when the autopilot left offboard."""
+        rel_last = np.full((self.spec.n, 3), np.nan)  # last known positions, any age
+        for pid, info in peers.items():
+            if info.pos_enu_m is not None:
+                rel_last[self.spec.index(pid)] = np.asarray(info.pos_enu_m, float) - pos
+        v_des, ready = landing.descent_velocity(
+            self.index, self.ids, pos, rel_last, self.c_row, float(self.spawn[2]), self.landing
+        )
+        fault = link.fault() or ""
+        if fault.startswith("offboard_lost"):
+            self._events.append("descent_fault")
+        elif ready:
+            self._events.append("descent_done")
+        amax = float(self.lim.max_accel_mps2)
+        a = landing.descent_accel(v_des, vel, amax, self.landing)
+        return guidance.with_repulsion(np.asarray(terms.repulsive, float), a, amax)
 
     def _command(
         self,

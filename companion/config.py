@@ -137,6 +137,10 @@ class PhasesSection(_Section):
     converged_volume_tol_m: float = Field(0.3, ge=0.0, le=100.0)
     converged_filter_s: float = Field(1.0, ge=0.0, le=60.0)
     land_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
+    land_mode: Literal["formation", "direct"] = "formation"
+    land_descent_speed_mps: float = Field(0.7, gt=0.0, le=2.0)
+    land_handover_alt_m: float = Field(1.0, ge=0.3, le=20.0)
+    land_descent_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
 
 
 class MotionSection(_Section):

@@ -16,8 +16,21 @@ GOTO_START       ``at_start`` flag                      phases.takeoff_timeout_s
 READY            every peer READY, FORMATION or HOLD    phases.barrier_timeout_s   LAND (fail)
 FORMATION        every agent CONVERGED (-> HOLD)        mission.duration_s         LAND (fail)
 HOLD             converged continuously for hold_s      mission.duration_s         LAND (fail)
+LAND (descent)   ``descent_done`` event (-> LAND)       phases.land_descent_       plain LAND
+                                                        timeout_s                  (autopilot)
 LAND             ``landed`` and not ``armed``           phases.land_timeout_s      FAILSAFE (fail)
 ===============  =====================================  =========================  =============
+
+Landing the formation (``phases.land_mode = "formation"``, the default): LAND entered from a
+phase under offboard control (GOTO_START, READY, FORMATION, HOLD) for any reason but a
+supervisor fault starts with a controlled descent (``Control.LAND``: the companion keeps
+offboard control and streams :func:`companion.landing.descent_velocity` through the speed
+loop, the repulsion and the safety filter); the machine then asks for the autopilot's LAND
+(``Action.LAND``) when the agent reports ``descent_done`` (low, with a clear footprint), or on
+``descent_fault`` (offboard lost, setpoints refused) or after ``land_descent_timeout_s``. The
+``land_timeout_s`` clock starts at that handover. Supervisor landings (``fault_land``: lost
+agent, geofence), landings from TAKEOFF or after a refused offboard start, and
+``land_mode = "direct"`` go to the autopilot's LAND at once, as before.
 
 FORMATION and HOLD share one clock (``duration_s`` bounds both together). HOLD falls back to
 FORMATION as soon as any agent stops reporting CONVERGED (the hold timer restarts). A peer
@@ -69,6 +82,7 @@ class Control(StrEnum):
     NONE = "none"  # no setpoint (autopilot in charge: takeoff, land, hold)
     GOTO_START = "goto_start"  # speed-limited PD to the start point plus repulsion
     FORMATION = "formation"  # the paper's law, saturated, plus the motion reference
+    LAND = "land"  # controlled descent of the formation (companion.landing), before LAND
 
 
 @dataclass(frozen=True)
@@ -83,6 +97,7 @@ class PhaseTimeouts:
     hold_s: float = 5.0
     land_s: float = 60.0
     arm_s: float = ARM_TIMEOUT_S
+    land_descent_s: float = 60.0  # controlled descent; 0 = no descent (plain LAND at once)
 
     @classmethod
     def from_mission(cls, mission) -> PhaseTimeouts:
@@ -96,6 +111,10 @@ class PhaseTimeouts:
             formation_s=float(mission.mission.duration_s),
             hold_s=float(ph.hold_s),
             land_s=float(ph.land_timeout_s),
+            land_descent_s=(
+                float(getattr(ph, "land_descent_timeout_s", 60.0))
+                if getattr(ph, "land_mode", "formation") == "formation" else 0.0
+            ),
         )
 
 
@@ -108,7 +127,8 @@ class PhaseInputs:
     including this one, to its CONVERGED health bit. ``events`` are names of things that
     happened since the last step: ``connect_ok``, ``connect_failed``, ``healthy_failed``,
     ``arm_failed``, ``takeoff_failed``, ``offboard_failed``, ``land_failed``, ``hold_done``,
-    ``cmd_land``, ``cmd_abort``, ``mission_failed`` (a fault doomed the mission: the outcome
+    ``cmd_land``, ``cmd_abort``, ``descent_done``, ``descent_fault``, ``mission_failed`` (a
+    fault doomed the mission: the outcome
     is fixed now, with ``fault_reason``, whatever ends the flight later), ``fault_land``
     (supervisor: land now, mission failed),
     ``fault_failsafe`` (supervisor: stop commanding, autopilot in charge).
@@ -140,6 +160,8 @@ class PhaseStep:
     reason: str = ""
 
 
+_OFFBOARD_PHASES = frozenset({Phase.GOTO_START, Phase.READY, Phase.FORMATION, Phase.HOLD})
+
 _CONTROL = {
     Phase.GOTO_START: Control.GOTO_START,
     Phase.READY: Control.GOTO_START,
@@ -165,6 +187,8 @@ class PhaseMachine:
         self._last_peer: dict[int, Phase] = {}
         self._pending: list[Action] = []
         self._news: list[tuple[str, str]] = []
+        self.descending = False  # LAND: controlled descent before the autopilot's LAND
+        self._descent_wanted = False
 
     # -- helpers -------------------------------------------------------------------------
     def _go(self, phase: Phase, t_s: float, detail: str = "") -> None:
@@ -187,7 +211,11 @@ class PhaseMachine:
         elif phase == Phase.FORMATION and self.formation_start_s is None:
             self.formation_start_s = t_s
         elif phase == Phase.LAND:
-            self._pending.append(Action.LAND)
+            if self._descent_wanted and self.timeouts.land_descent_s > 0.0:
+                self.descending = True
+                self._news.append(("land_descent", "controlled descent of the formation"))
+            else:
+                self._pending.append(Action.LAND)
         elif phase == Phase.ABORTED:
             self._pending.append(Action.HOLD)
 
@@ -196,7 +224,17 @@ class PhaseMachine:
             self.ok = False
             self.reason = reason
 
-    def _land(self, t_s: float, ok: bool, reason: str, armed: bool, in_air: bool) -> None:
+    def _handover(self, t_s: float, why: str) -> None:
+        """End of the controlled descent: the autopilot's LAND (its clock starts now)."""
+        self.descending = False
+        self.entered_s = t_s
+        self._pending.append(Action.LAND)
+        self._news.append(("land_handover", why))
+
+    def _land(
+        self, t_s: float, ok: bool, reason: str, armed: bool, in_air: bool, descend: bool = True
+    ) -> None:
+        self._descent_wanted = descend and self.phase in _OFFBOARD_PHASES
         if ok:
             if self.ok is None:
                 self.ok, self.reason = True, reason
@@ -242,7 +280,7 @@ class PhaseMachine:
                     self._go(Phase.ABORTED, t, why + " before take-off")
                     self._pending.clear()
                 else:
-                    self._land(t, False, why, x.armed, x.in_air)
+                    self._land(t, False, why, x.armed, x.in_air, descend="cmd_land" in ev)
             ph = self.phase
             elapsed = t - self.entered_s
 
@@ -274,7 +312,7 @@ class PhaseMachine:
                 self._land(t, False, "take-off failed or timed out", x.armed, x.in_air)
         elif ph == Phase.GOTO_START:
             if "offboard_failed" in ev:
-                self._land(t, False, "offboard start refused", x.armed, x.in_air)
+                self._land(t, False, "offboard start refused", x.armed, x.in_air, descend=False)
             elif x.at_start:
                 self._go(Phase.READY, t)
             elif elapsed > to.takeoff_s:
@@ -292,6 +330,18 @@ class PhaseMachine:
                 self._land(t, False, f"barrier timeout: agents {missing} not ready", True, True)
         elif ph in _FORMATION_PHASES:
             self._formation_step(x)
+        elif ph == Phase.LAND and self.descending:
+            if x.landed and not x.armed:
+                self.descending = False
+                if self.ok is None:
+                    self._fail("landed without a completed formation")
+                self._go(Phase.LANDED, t, "landed and disarmed")
+            elif "descent_fault" in ev:
+                self._handover(t, "descent fault: plain LAND")
+            elif "descent_done" in ev:
+                self._handover(t, "low and clear: autopilot LAND")
+            elif elapsed > to.land_descent_s:
+                self._handover(t, "descent timeout: plain LAND")
         elif ph == Phase.LAND:
             if x.landed and not x.armed:
                 if self.ok is None:
@@ -342,9 +392,12 @@ class PhaseMachine:
             self._land(t, False, "formation not converged and held within duration_s", True, True)
 
     def _emit(self) -> PhaseStep:
+        control = _CONTROL.get(self.phase, Control.NONE)
+        if self.phase == Phase.LAND and self.descending:
+            control = Control.LAND
         step = PhaseStep(
             phase=self.phase,
-            control=_CONTROL.get(self.phase, Control.NONE),
+            control=control,
             actions=tuple(self._pending),
             events=tuple(self._news),
             done=self.phase in TERMINAL_PHASES,

@@ -6,7 +6,8 @@ from companion.phases import Action, Control, PhaseInputs, PhaseMachine, PhaseTi
 from companion.status import Phase
 
 TO = PhaseTimeouts(
-    connect_s=5, healthy_s=5, takeoff_s=10, barrier_s=8, formation_s=30, hold_s=2, land_s=20
+    connect_s=5, healthy_s=5, takeoff_s=10, barrier_s=8, formation_s=30, hold_s=2, land_s=20,
+    land_descent_s=0.0,  # land_mode = "direct": the controlled descent has its own tests
 )
 PEERS = (2, 3, 4)
 
