@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from companion.phases import Action, Control, PhaseInputs, PhaseMachine, PhaseTimeouts
 from companion.status import Phase
 
@@ -198,3 +200,53 @@ def test_first_failure_cause_is_the_reason():
     assert s.phase == Phase.FORMATION  # the supervisor holds; the phase stays
     s = m.step(_air(t + 3, {2: Phase.LAND, 3: Phase.FORMATION, 4: Phase.FORMATION}))
     assert s.phase == Phase.LAND and m.ok is False and m.reason == "agent 4 lost"
+
+
+def test_hold_then_land_succeeds_on_a_formation_as_good_as_a_gps_estimate_allows():
+    """Every agent judges its own edges and volume with the mission's default criterion
+    (companion.convergence, as the agent loop does) on an exact tetrahedron seen through a
+    GPS-class estimate (0.2 m per-axis noise, 0.3 s correlation); the phase machine of agent 1
+    reaches HOLD, holds 5 s and lands with success well inside duration_s. Under the old 1 %
+    rule the same data never completes the hold (checked over 10 s: duration_s runs out)."""
+    import math
+
+    import numpy as np
+
+    from companion.config import parse_mission
+    from companion.convergence import ConvergenceRule, ConvergenceTracker
+    from companion.guidance import own_errors
+
+    path = Path(__file__).resolve().parent.parent / "configs" / "paper_tetrahedron.toml"
+    mission = parse_mission(path.read_text(), str(path))
+    spec = mission.formation_spec()
+    target = np.array([[0.0, 0, 0], [2.0, 0, 0], [1.0, math.sqrt(3), 0],
+                       [1.0, 1 / math.sqrt(3), 2 * math.sqrt(2 / 3)]]) + [0, 0, 5.0]
+    for rule, should_land, duration in ((ConvergenceRule.from_phases(mission.phases), True, 60.0),
+                                        (ConvergenceRule.relative(0.01, 0.02), False, 10.0)):
+        timeouts = PhaseTimeouts(formation_s=duration, hold_s=5.0, land_descent_s=0.0)
+        rng = np.random.default_rng(11)
+        trackers = [ConvergenceTracker(rule) for _ in range(4)]
+        m = PhaseMachine(1, (1, *PEERS), timeouts)
+        _fly_to_ready(m)
+        m.step(_air(6.0, dict.fromkeys(PEERS, Phase.READY)))
+        noise = rng.normal(0, 0.2, (4, 3))
+        phi = math.exp(-0.02 / 0.3)
+        t, s, hold_lost = 6.0, None, 0
+        for k in range(int((duration + 1.0) / 0.02)):
+            t = 6.0 + 0.02 * (k + 1)
+            noise = phi * noise + math.sqrt(1 - phi * phi) * rng.normal(0, 0.2, (4, 3))
+            q = target + noise
+            conv = {}
+            for a in range(4):
+                conv[a + 1] = trackers[a].update(t, *own_errors(spec, a, q - q[a]))
+            s = m.step(_air(t, {p: Phase.HOLD if m.phase == Phase.HOLD else Phase.FORMATION
+                                for p in PEERS}, conv))
+            hold_lost += any(n == ("phase", "HOLD -> FORMATION: convergence lost")
+                             for n in s.events)
+            if s.phase == Phase.LAND:
+                break
+        if should_land:
+            assert s.phase == Phase.LAND and m.ok is True, (m.reason, hold_lost)
+            assert t < 6.0 + 30.0
+        else:
+            assert m.ok is False and "not converged" in m.reason
