@@ -38,7 +38,10 @@ def write_mission(tmp_path: Path, autopilot: str = "px4", hold_s: float = 2.0) -
     text = text.replace(
         "[phases]\n",
         "[phases]\nconnect_timeout_s = 15.0\nhealthy_timeout_s = 15.0\n"
-        "takeoff_timeout_s = 20.0\nbarrier_timeout_s = 20.0\nland_timeout_s = 30.0\n",
+        "takeoff_timeout_s = 20.0\nbarrier_timeout_s = 20.0\nland_timeout_s = 30.0\n"
+        # the emulator's estimate is exact: RTK-grade absolute tolerances (the 0.3 m default
+        # is for a GPS-grade estimate), so the held formation is within 1 % as checked below
+        "converged_distance_tol_m = 0.02\nconverged_volume_tol_m = 0.02\n",
     )
     text = text.replace('autopilot = "px4"', f'autopilot = "{autopilot}"')
     path = tmp_path / "mission.toml"
