@@ -164,14 +164,14 @@ def filter_series(t_s: np.ndarray, x: np.ndarray, filter_s: float) -> np.ndarray
 
 
 def hysteresis(enter: np.ndarray, stay: np.ndarray) -> np.ndarray:
-    """State (T,) bool along axis 0: becomes True where ``enter``, stays True while ``stay``
-    (``enter`` implies ``stay``), False otherwise."""
+    """State (T, ...) bool along axis 0: becomes True where ``enter``, stays True while
+    ``stay`` (``enter`` implies ``stay``), False otherwise; other axes (runs) independent."""
     enter = np.asarray(enter, bool)
     stay = np.asarray(stay, bool) | enter
     out = np.zeros(enter.shape, bool)
-    state = False
+    state = np.zeros(enter.shape[1:], bool)
     for k in range(len(enter)):
-        state = bool(enter[k]) or (state and bool(stay[k]))
+        state = enter[k] | (state & stay[k])
         out[k] = state
     return out
 

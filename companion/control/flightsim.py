@@ -1,23 +1,31 @@
 """Flight-model simulation: the deployed loop, vectorised over runs (numpy, ENU m, s).
 
-What ``companion run`` flies, per agent and per control step of 1 / ``rate_hz`` seconds:
-its estimate of its own state (the vehicle's estimate-error model), the others' states as it
-last received them (published one control step earlier: the neighbour delay), the law
-evaluated from that view (:func:`companion.formation.law.view_control_parts`, equal to the
-companion's :func:`agent_control` row by row), the flown command
-(:func:`companion.control.command.flight_command`, the same function the companion calls),
-the braking-distance safety filter, held for the whole step (zero-order hold), realised by
-the vehicle response model (:mod:`flightmodel.response`: the autopilot's lag, limits, drag and
-biases, and the attitude-tracking lag of the emulator's linearization) at ``physics_hz``.
+What ``companion run`` flies in its formation phase, per agent and control step of
+1 / ``rate_hz`` seconds, with the same functions:
 
-Every figure is computed on the TRUTH (margins, collisions) and on the ESTIMATES the
-companions see (convergence, as the companion and the SITL report judge it).
+1. its estimate of its own state: the vehicle's estimate-error model
+   (:mod:`flightmodel.estimate`, the emulator's own definition);
+2. :func:`companion.control.command.observer_step` on that estimate;
+3. the others' states as it last received them: what they published (their estimate and
+   observed velocity) ``delay_steps`` control steps earlier (the neighbour delay);
+4. the law from that view, :func:`companion.formation.law.view_control_parts` (the companion
+   calls it too), the anchor, :func:`companion.control.command.formation_command`;
+5. the braking-distance safety filter from each agent's view
+   (:func:`companion.formation.safety.safe_commands_view`, floor and ceiling included);
+6. the command held for the whole step (zero-order hold) and realised by the vehicle model
+   (:class:`flightmodel.response.PointMassBatch`: the autopilot's lag, limits, drag and
+   biases, and the emulator's attitude-tracking lag), integrated at ``physics_hz``.
+
+It starts where ``companion run`` starts its formation phase: every agent hovering at its
+start point, the observer warm (the go-to-start phase ran it). Every figure is computed on the
+TRUTH (margins, collisions, altitude) and on the ESTIMATES the companions see (convergence,
+judged with :mod:`companion.convergence`, the companion's and the SITL report's criterion).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -29,13 +37,9 @@ from companion.control.command import (
     observer_step,
     sent,
 )
+from companion.convergence import ConvergenceRule, converged_series, volume_gradient_m2
 from companion.formation.law import _batch_table, view_control_parts
-from companion.formation.safety import (
-    DEFAULT_SAFETY,
-    SafetyParams,
-    filter_command,
-    pair_constraints,
-)
+from companion.formation.safety import DEFAULT_SAFETY, SafetyParams, safe_commands_view
 from companion.formation.spec import FormationSpec, Gains
 from companion.formation.volume import cross
 from flightmodel.estimate import EstimateBatch, EstimateParams
@@ -51,39 +55,39 @@ class FlightSimConfig:
     physics_hz: float = 250.0
     delay_steps: int = 1
     """control steps between an agent's publication and its use by the others (>= 0)"""
-    record_every: int = 5
-    """record the (decimated) trajectory every this many control steps"""
+    record_hz: float = 10.0
+    """rate of the recorded error series (and of the convergence judgement)"""
+    keep_runs: int = 1
+    """runs whose full trajectory (true and estimated positions, commands) is kept"""
 
 
 @dataclass
 class FlightResult:
-    """Outcome of :func:`simulate_flight`, arrays over runs (R,) unless stated."""
+    """Outcome of :func:`simulate_flight`: arrays over runs (R,) unless stated."""
 
-    t_s: np.ndarray  # (T,) record times
-    q_true_m: np.ndarray  # (R, T, N, 3)
-    q_est_m: np.ndarray  # (R, T, N, 3)
-    u_mps2: np.ndarray  # (R, T, N, 3)
-    dist_err_est_m: np.ndarray  # (R, T) max |r - d| over edges (estimates)
-    dist_err_true_m: np.ndarray  # (R, T) (truth)
-    vol_err_est: np.ndarray  # (R, T) max relative volume error (estimates), sign wrong = 1+
-    vol_sign_ok_true: np.ndarray  # (R, T) every volume sign right (truth)
-    min_margin_true_m: np.ndarray  # (R,) smallest pair margin r - c over the whole run (truth)
+    t_s: np.ndarray  # (T,) record times, s from the start of the formation phase
+    dist_err_est_m: np.ndarray  # (R, T) max |r - d| over the edges, on the estimates
+    dist_err_true_m: np.ndarray  # (R, T) the same on the truth
+    converged_series: np.ndarray  # (R, T) the convergence criterion's state (estimates)
+    min_margin_true_m: np.ndarray  # (R,) smallest pair margin r - c_ij over the run (truth)
     min_alt_true_m: np.ndarray  # (R,) lowest altitude of any agent (truth)
-    converged: np.ndarray  # (R,) bool
-    convergence_time_s: np.ndarray  # (R,) NaN if not converged
+    converged: np.ndarray  # (R,) bool: converged at the end
+    convergence_time_s: np.ndarray  # (R,) from when it stayed converged; NaN if not
+    wrong_orientation: np.ndarray  # (R,) bool: some volume sign wrong at the end (truth)
     final_dist_err_true_m: np.ndarray  # (R,)
     final_dist_err_est_m: np.ndarray  # (R,)
+    final_vol_err_true_m3: np.ndarray  # (R,) max |alpha - alpha*| at the end (truth)
     final_speed_rms_mps: np.ndarray  # (R,) RMS true speed over the last 10 s
-    limit_cycle: np.ndarray  # (R,) bool: error oscillation amplitude in the last 10 s large
-    extras: dict = field(default_factory=dict)
+    tail_amplitude_m: np.ndarray  # (R,) peak-to-peak of the true error over the last 10 s
+    q_true_m: np.ndarray  # (K, T, N, 3) trajectories of the first K runs (truth)
+    q_est_m: np.ndarray  # (K, T, N, 3) (estimates)
+    u_mps2: np.ndarray  # (K, T, N, 3) commands sent
 
 
-def _edge_err(q: np.ndarray, spec: FormationSpec) -> np.ndarray:
+def _edge_vectors(q: np.ndarray, spec: FormationSpec) -> np.ndarray:
     t = _batch_table(spec)
-    if not len(t.ei):
-        return np.zeros(q.shape[:-2])
     r = np.linalg.norm(q[..., t.ej, :] - q[..., t.ei, :], axis=-1)
-    return np.abs(r - t.ed)
+    return r - t.ed
 
 
 def _volumes(q: np.ndarray, spec: FormationSpec) -> np.ndarray:
@@ -105,93 +109,79 @@ def simulate_flight(
     cfg: FlightSimConfig = FlightSimConfig(),
     *,
     seed: int = 0,
+    rule: ConvergenceRule | None = None,
     safety: SafetyParams = DEFAULT_SAFETY,
-    distance_tol_m: np.ndarray | None = None,
-    volume_tol: float = 0.02,
-    floor_m: float = -np.inf,
-    on_step: Callable[[int], None] | None = None,
+    z_min_m: float = -np.inf,
+    z_max_m: float = np.inf,
+    progress: Callable[[int, int], None] | None = None,
 ) -> FlightResult:
     """Simulate the flown loop from hover at ``q0_m`` (R, N, 3) (ENU m, zero velocity).
 
-    ``gains``: the law's gains as the companion evaluates them (already normalised for
-    ``law = "flight"``); ``anchor_m`` (3,): the anchor point c*. ``distance_tol_m`` (E,): the
-    tolerance of each edge (default 1 % of d_ij); ``volume_tol``: relative volume tolerance.
-    Convergence: every edge and volume within tolerance on the companions' estimates from a
-    record time to the end. ``seed`` seeds the vehicles' biases and estimate errors.
+    ``gains``, ``params``, ``anchor_m``: as :func:`companion.control.setup.flight_setup`
+    gives them (the companion's own); ``response`` / ``estimate``: the vehicle models;
+    ``rule``: the convergence criterion (default :class:`ConvergenceRule`); ``z_min_m`` /
+    ``z_max_m``: the safety filter's floor and ceiling; ``seed``: the vehicles' biases and
+    estimate errors. ``progress(step, steps)`` is called every control step.
     """
     q0 = np.asarray(q0_m, dtype=float)
     R, N, _ = q0.shape
     t = _batch_table(spec)
+    rule = rule or ConvergenceRule()
     dt = 1.0 / cfg.rate_hz
     sub = max(1, int(round(cfg.physics_hz / cfg.rate_hz)))
     steps = int(round(cfg.duration_s * cfg.rate_hz))
+    every = max(1, int(round(cfg.rate_hz / cfg.record_hz)))
+    keep = min(R, max(0, cfg.keep_runs))
     rng = np.random.default_rng(seed)
     veh = PointMassBatch(response, (R, N), seed=int(rng.integers(2**31)))
     veh.reset(q0)
     est = EstimateBatch(estimate, (R, N), seed=int(rng.integers(2**31)))
     cs = CommandState.zeros((R, N))
     c = np.asarray(spec.collision_distance_m, float)
-    c_self = c.copy()
-    c_self[np.eye(N, dtype=bool)] = np.nan
-    sign = np.where(np.arange(N)[None, :] > np.arange(N)[:, None], 1.0, -1.0)
-    amax = params.max_accel_mps2
-    anchor = np.asarray(anchor_m, float)
-    dtol = (0.01 * t.ed) if distance_tol_m is None else np.asarray(distance_tol_m, float)
-    a_star = np.asarray(t.alpha, float)
     iu, ju = np.triu_indices(N, 1)
     c_pairs = c[iu, ju]
-
-    qe, ve = est.step(veh.p, veh.v, dt)
-    hist_q = [qe.copy() for _ in range(cfg.delay_steps + 1)]
-    hist_v = [ve.copy() for _ in range(cfg.delay_steps + 1)]
-    rec_t, rec_qt, rec_qe, rec_u = [], [], [], []
-    bad_d, derr_e, derr_t, verr_e, vsign_t = [], [], [], [], []
+    anchor = np.asarray(anchor_m, float)
+    centroid = params.flight and params.anchor == "centroid"
+    hist: list[tuple[np.ndarray, np.ndarray]] = []
+    rec_t: list[float] = []
+    e_est, e_true, v_est, g_est, v_true = [], [], [], [], []
+    traj_t, traj_e, traj_u = [], [], []
     min_margin = np.full(R, np.inf)
     min_alt = np.full(R, np.inf)
-    eye = np.eye(N, dtype=bool)[None, :, :, None]
+    u = np.zeros((R, N, 3))
     for k in range(steps + 1):
-        qe, ve = est.step(veh.p, veh.v, dt) if k else (qe, ve)
-        qs, vs = hist_q[-1 - cfg.delay_steps], hist_v[-1 - cfg.delay_steps]
-        # each agent: own estimate for itself, delayed states of the others
+        qe, ve = est.step(veh.p, veh.v, dt)
         if params.flight:
             v_own, bias = observer_step(cs, qe, ve, dt, params)
         else:
-            v_own, bias = ve, 0.0
+            v_own, bias = ve, np.zeros_like(ve)
+        if not hist:  # before the formation phase: everyone has published its hover state
+            hist = [(qe.copy(), np.array(v_own, float))] * (cfg.delay_steps + 1)
+        qs, vs = hist[0]
         rep, res = view_control_parts(spec, gains, qe, qs, v_own, vs)
-        if params.flight and params.anchor == "centroid":
-            seen = (qs.sum(axis=1, keepdims=True) - qs + qe) / N  # (R, N, 3) per agent
+        anc = None
+        if centroid:
+            seen = (qs.sum(axis=1, keepdims=True) - qs + qe) / N  # each agent's own view
             anc = anchor_accel(seen, anchor, params.k_anchor)
-        else:
-            anc = None
         u = formation_command(rep, res, v_own, bias, anc, params)
-        # what every agent publishes: its estimate and its observed velocity
-        hist_q.append(qe.copy())
-        hist_v.append(np.array(v_own, dtype=float))
-        hist_q.pop(0)
-        hist_v.pop(0)
-        # safety filter on each agent's view
-        x = np.where(eye, 0.0, qs[:, None, :, :] - qe[:, :, None, :])
-        w = np.where(eye, 0.0, vs[:, None, :, :] - np.asarray(v_own)[:, :, None, :])
-        nrm, bnd = pair_constraints(x, w, np.broadcast_to(c_self, (R, N, N)), amax, safety,
-                                    sign)
-        u = filter_command(u, nrm, bnd, amax, safety)
+        u = safe_commands_view(qe, qs, v_own, vs, u, c, params.max_accel_mps2, safety,
+                               z_min_m, z_max_m)
         sent(cs, u)
-        if k % cfg.record_every == 0 or k == steps:
-            de = _edge_err(qe, spec)
-            dtr = _edge_err(veh.p, spec)
-            ve_ = _volumes(qe, spec)
-            vt_ = _volumes(veh.p, spec)
+        hist = hist[1:] + [(qe.copy(), np.array(v_own, float))]
+        if k % every == 0 or k == steps:
             rec_t.append(k * dt)
-            rec_qt.append(veh.p.copy())
-            rec_qe.append(qe.copy())
-            rec_u.append(u.copy())
-            bad_d.append((de > dtol).any(axis=-1))
-            derr_e.append(de.max(axis=-1, initial=0.0))
-            derr_t.append(dtr.max(axis=-1, initial=0.0))
-            rel_v = np.abs(ve_ - a_star) / np.maximum(np.abs(a_star), 1e-12)
-            ok_v = (rel_v <= volume_tol) & (np.sign(ve_) == np.sign(a_star))
-            verr_e.append(~ok_v.all(axis=-1))
-            vsign_t.append((np.sign(vt_) == np.sign(a_star)).all(axis=-1))
+            e_est.append(_edge_vectors(qe, spec))
+            e_true.append(_edge_vectors(veh.p, spec))
+            v_est.append(_volumes(qe, spec) - t.alpha)
+            v_true.append(_volumes(veh.p, spec) - t.alpha)
+            if len(t.tup):
+                g_est.append(volume_gradient_m2(qe[:, t.tup, :]))
+            else:
+                g_est.append(np.zeros((R, 0)))
+            if keep:
+                traj_t.append(veh.p[:keep].copy())
+                traj_e.append(qe[:keep].copy())
+                traj_u.append(u[:keep].copy())
         if k == steps:
             break
         h = dt / sub
@@ -200,44 +190,49 @@ def simulate_flight(
             d = np.linalg.norm(veh.p[:, ju, :] - veh.p[:, iu, :], axis=-1) - c_pairs
             np.minimum(min_margin, d.min(axis=-1, initial=np.inf), out=min_margin)
             np.minimum(min_alt, veh.p[..., 2].min(axis=-1), out=min_alt)
-        if on_step is not None:
-            on_step(k)
+        if progress is not None:
+            progress(k + 1, steps)
 
-    t_rec = np.asarray(rec_t)
-    bad = np.stack(bad_d, axis=1) | np.stack(verr_e, axis=1)  # (R, T) out of tolerance
-    derr_true = np.stack(derr_t, axis=1)
-    derr_est = np.stack(derr_e, axis=1)
-    # converged from the first record after which nothing is bad
-    T = len(t_rec)
-    last_bad = np.where(bad.any(axis=1), T - 1 - np.argmax(bad[:, ::-1], axis=1), -1)
-    converged = last_bad < T - 1
-    conv_t = np.where(converged, t_rec[np.minimum(last_bad + 1, T - 1)], np.nan)
-    q_true = np.stack(rec_qt, axis=1)
-    tail = t_rec >= t_rec[-1] - 10.0
-    if len(t_rec) > 1:
-        v_rec = np.diff(q_true, axis=1) / np.diff(t_rec)[None, :, None, None]
-        speed = np.linalg.norm(v_rec[:, tail[1:]], axis=-1)
-        speed_rms = np.sqrt((speed**2).mean(axis=(1, 2)))
+    tr = np.asarray(rec_t)
+    E_est = np.stack(e_est)  # (T, R, E)
+    E_true = np.stack(e_true)
+    V_est = np.stack(v_est)  # (T, R, L)
+    V_true = np.stack(v_true)
+    conv = converged_series(rule, tr, E_est, t.ed, V_est, t.alpha, np.stack(g_est))  # (T, R)
+    T = len(tr)
+    conv_end = conv[-1]
+    last_bad = np.where((~conv).any(axis=0), T - 1 - np.argmax((~conv)[::-1], axis=0), -1)
+    conv_t = np.where(conv_end, tr[np.minimum(last_bad + 1, T - 1)], np.nan)
+    derr_true = np.abs(E_true).max(axis=-1, initial=0.0).T  # (R, T)
+    derr_est = np.abs(E_est).max(axis=-1, initial=0.0).T
+    tail = tr >= tr[-1] - 10.0
+    amp = derr_true[:, tail].max(axis=1) - derr_true[:, tail].min(axis=1)
+    sign_ok = (np.sign(V_true[-1] + t.alpha) == np.sign(t.alpha)).all(axis=-1)
+    if keep:
+        qt = np.stack(traj_t, axis=1)
+        qe_k = np.stack(traj_e, axis=1)
+        uk = np.stack(traj_u, axis=1)
     else:
-        speed_rms = np.zeros(R)
-    err_tail = derr_true[:, tail]
-    amp = err_tail.max(axis=1) - err_tail.min(axis=1)
-    limit_cycle = amp > np.maximum(0.1, 0.05 * float(np.median(t.ed)) if len(t.ed) else 0.1)
+        qt = qe_k = uk = np.zeros((0, T, N, 3))
+    # the true speed in the last 10 s from the recorded (estimate-free) error series is not
+    # enough: measure it on the vehicles' own velocity at the end and on the kept runs
+    speed = np.linalg.norm(veh.v, axis=-1)
     return FlightResult(
-        t_s=t_rec,
-        q_true_m=q_true,
-        q_est_m=np.stack(rec_qe, axis=1),
-        u_mps2=np.stack(rec_u, axis=1),
+        t_s=tr,
         dist_err_est_m=derr_est,
         dist_err_true_m=derr_true,
-        vol_err_est=np.stack(verr_e, axis=1),
-        vol_sign_ok_true=np.stack(vsign_t, axis=1),
+        converged_series=conv.T,
         min_margin_true_m=min_margin,
         min_alt_true_m=min_alt,
-        converged=converged,
+        converged=conv_end,
         convergence_time_s=conv_t,
+        wrong_orientation=~sign_ok,
         final_dist_err_true_m=derr_true[:, -1],
         final_dist_err_est_m=derr_est[:, -1],
-        final_speed_rms_mps=speed_rms,
-        limit_cycle=limit_cycle & ~converged | (amp > 0.5),
+        final_vol_err_true_m3=np.abs(V_true[-1]).max(axis=-1, initial=0.0),
+        final_speed_rms_mps=np.sqrt((speed**2).mean(axis=-1)),
+        tail_amplitude_m=amp,
+        q_true_m=qt,
+        q_est_m=qe_k,
+        u_mps2=uk,
     )

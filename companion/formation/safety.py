@@ -376,16 +376,42 @@ def safe_commands(
     ``u_mps2`` (..., N, 3) ENU m, m/s, m/s^2 (leading axes = runs); ``collision_distance_m``
     (N, N) c_ij; ``z_min_m`` / ``z_max_m``: floor and ceiling (m, ENU z), scalars or
     broadcastable to (..., N) (+-inf = none). Returns the filtered commands (..., N, 3)."""
-    q = np.asarray(q_m, float)
-    p = np.asarray(p_mps, float)
-    n_ag = q.shape[-2]
-    x = q[..., None, :, :] - q[..., :, None, :]  # [..., i, j] = q_j - q_i
-    w = p[..., None, :, :] - p[..., :, None, :]
+    return safe_commands_view(q_m, q_m, p_mps, p_mps, u_mps2, collision_distance_m,
+                              max_accel_mps2, params, z_min_m, z_max_m)
+
+
+def safe_commands_view(
+    q_own_m: np.ndarray,
+    q_seen_m: np.ndarray,
+    p_own_mps: np.ndarray,
+    p_seen_mps: np.ndarray,
+    u_mps2: np.ndarray,
+    collision_distance_m: np.ndarray,
+    max_accel_mps2: float,
+    params: SafetyParams = DEFAULT_SAFETY,
+    z_min_m: np.ndarray | float = -math.inf,
+    z_max_m: np.ndarray | float = math.inf,
+) -> np.ndarray:
+    """:func:`safe_commands` where every agent i filters with its OWN view: its own state
+    ``q_own_m[..., i]``, ``p_own_mps[..., i]`` and the others' as it last received them,
+    ``q_seen_m``, ``p_seen_mps`` (all (..., N, 3) ENU m, m/s); this is what each companion's
+    :func:`safe_command` does (the flight-model simulator's call)."""
+    qo = np.asarray(q_own_m, float)
+    qs = np.asarray(q_seen_m, float)
+    po = np.asarray(p_own_mps, float)
+    ps = np.asarray(p_seen_mps, float)
+    n_ag = qo.shape[-2]
+    x = qs[..., None, :, :] - qo[..., :, None, :]  # [..., i, j] = q_j (seen) - q_i (own)
+    w = ps[..., None, :, :] - po[..., :, None, :]
+    eye = np.eye(n_ag, dtype=bool)[..., None]
+    x = np.where(eye, 0.0, x)
+    w = np.where(eye, 0.0, w)
     c = np.array(collision_distance_m, float)
     c[np.eye(n_ag, dtype=bool)] = np.nan  # no constraint on itself
     sign = np.where(np.arange(n_ag)[None, :] > np.arange(n_ag)[:, None], 1.0, -1.0)
     n, b = pair_constraints(x, w, c, max_accel_mps2, params, sign)
-    na, ba = altitude_constraints(q[..., 2], p[..., 2], z_min_m, z_max_m, max_accel_mps2, params)
+    na, ba = altitude_constraints(qo[..., 2], po[..., 2], z_min_m, z_max_m, max_accel_mps2,
+                                  params)
     if not np.isfinite(ba).any():  # no altitude limit binds anywhere: the pairs alone
         return filter_command(u_mps2, n, b, max_accel_mps2, params)
     n_all = np.concatenate([np.broadcast_to(n, b.shape + (3,)), na], axis=-2)
