@@ -156,3 +156,43 @@ def test_simulate_rechecks_a_fixed_step_touch_with_the_exact_law(tmp_path: Path)
     assert proc.returncode == 0, proc.stderr
     r2 = _report(out2)
     assert r2["collisions"] == r2["collisions_fixed_step"] == 1 and r2["recheck"] is None
+
+
+PAPER_LAW = ("barrier_epsilon_m = 0.01", 'barrier_epsilon_m = 0.01\nlaw = "paper"')
+
+
+def _variant(tmp_path: Path, *subs: tuple[str, str]) -> str:
+    text = (REPO_ROOT / PAPER).read_text()
+    for old, new in subs:
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp_path / "m.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def test_check_prints_the_flown_loop_damping() -> None:
+    proc = run_cli("companion", "check", PAPER)
+    assert proc.returncode == 0, proc.stderr
+    out = " ".join(proc.stdout.split())  # rich wraps long lines
+    assert "flight stability ([vehicle] response 'ideal' on px4, law flight)" in out
+    assert "worst mode damping ratio 0." in out
+
+
+def test_check_refuses_gains_unstable_on_the_mission_response(tmp_path: Path) -> None:
+    """The paper's law with a stiff volume gain on the PX4 SIH response: the linearised
+    flown loop has a growing mode; one line, exit 2, with stable gains suggested."""
+    path = _variant(tmp_path, PAPER_LAW,
+                    ("k_v = 2.0", "k_v = 20.0"), ('response = "ideal"', 'response = "px4_sih"'))
+    line = one_error_line(run_cli("companion", "check", path))
+    assert "controller: the flown loop is unstable" in line
+    assert "'px4_sih'" in line and 'law = "flight"' in line and "scale k_a, k_r, k_v by" in line
+
+
+def test_check_warns_when_the_damping_is_thin(tmp_path: Path) -> None:
+    path = _variant(tmp_path, PAPER_LAW,
+                    ('response = "ideal"', 'response = "px4_sih"'))
+    proc = run_cli("companion", "check", path)
+    assert proc.returncode == 0, proc.stderr
+    out = " ".join(proc.stdout.split())  # rich wraps long lines
+    assert "thinly damped" in out and "1 warning(s)" in out

@@ -1,7 +1,9 @@
 """`companion check MISSION`: validate a mission file and print a human summary.
 
 Exit status 0 when the mission (file, agents, formation) is valid; a bad mission raises
-:class:`companion.errors.UserError` (one line on stderr, exit status 2).
+:class:`companion.errors.UserError` (one line on stderr, exit status 2). It also linearises
+the flown loop about the target for the mission's ``[vehicle]`` response
+(:func:`check_flight_stability`): unstable gains exit 2, thinly damped ones warn.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import itertools
 
 import numpy as np
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from companion.config import Mission, load_mission
@@ -39,13 +42,71 @@ def handle(args: argparse.Namespace) -> int:
         console = Console(highlight=False, width=120)
     if not args.quiet:
         print_summary(console, mission, spec, report)
-    warnings = mission.warnings + list(getattr(report, "warnings", []))
+    flight_warnings = check_flight_stability(console, mission, quiet=args.quiet)
+    warnings = mission.warnings + list(getattr(report, "warnings", [])) + flight_warnings
     console.print(
         f"[bold green]valid[/]: {mission.path}: {spec.n} agents, {len(spec.edges)} edges, "
         f"{len(spec.volumes)} volume tuples"
         + (f", {len(warnings)} warning(s)" if warnings else "")
     )
     return 0
+
+
+#: below this damping ratio of the worst mode the flown loop is called thin (a warning)
+THIN_DAMPING = 0.2
+
+
+def check_flight_stability(console: Console, mission: Mission, quiet: bool = False
+                           ) -> list[str]:
+    """Linearise the flown loop about the target for the mission's ``[vehicle]`` response
+    (:mod:`companion.control.stability`): print the worst mode's damping ratio; UserError
+    (exit 2) if it is unstable, a warning (returned) when the damping is thin."""
+    from companion.control.setup import flight_setup
+    from companion.errors import UserError
+
+    fs = flight_setup(mission)
+    v = mission.vehicle
+    c = mission.controller
+    st = fs.stability
+    if st is None:
+        if not quiet:
+            console.print("flight stability: not computed (the formation has no target shape)")
+        return []
+    where = f"[vehicle] response {v.response!r} on {v.autopilot}"
+    g = fs.gains
+    if not quiet:
+        console.print(
+            f"flight stability ({escape(where)}, law {c.law}): worst mode damping ratio "
+            f"{st.zeta:.2f} at {st.omega_radps:.2f} rad/s, slowest decay "
+            f"{st.slowest_rate_per_s:.3f} 1/s; size scale {fs.scale:.3g}, schedule factor "
+            f"{fs.kappa:.2f} -> flown "
+            f"k_a={g.k_a:.3g} k_r={g.k_r:.3g} k_v={g.k_v:.3g} k_d={g.k_d:.3g}"
+        )
+    if st.zeta > THIN_DAMPING:
+        return []
+    from companion.control.stability import schedule, stiffness_matrix
+
+    suggestion = ""
+    if fs.params.flight and not c.schedule:
+        suggestion = "set [controller] schedule = true"
+    else:
+        best = schedule(stiffness_matrix(mission.formation_spec(), g), fs.loop, 0.3)
+        if best.zeta > st.zeta:
+            k = best.kappa
+            suggestion = (f"scale k_a, k_r, k_v by {k:g} (k_a = {c.k_a * k:.3g}, "
+                          f"k_r = {c.k_r * k:.3g}, k_v = {c.k_v * k:.3g})")
+        if c.law == "paper":
+            suggestion = 'use [controller] law = "flight"' + (
+                f", or {suggestion}" if suggestion else "")
+        suggestion = suggestion or "raise [controller] k_d or lower k_a and k_v"
+    msg = (f"{mission.path}: controller: the flown loop is "
+           f"{'unstable' if st.zeta <= 0 else 'thinly damped'} with the {where} (worst mode "
+           f"damping ratio {st.zeta:.2f} at {st.omega_radps:.2f} rad/s); {suggestion}")
+    if st.zeta <= 0.0:
+        raise UserError(msg)
+    if not quiet:
+        console.print(f"[yellow]warning[/]: {escape(msg)}")
+    return [msg]
 
 
 def _fmt(v: object, nd: int = 3) -> str:
@@ -138,4 +199,4 @@ def print_summary(console: Console, mission: Mission, spec, report) -> None:
     for n in notes:
         console.print(f"note: {n}")
     for w in mission.warnings + list(getattr(report, "warnings", [])):
-        console.print(f"[yellow]warning[/]: {w}")
+        console.print(f"[yellow]warning[/]: {escape(w)}")
