@@ -298,13 +298,13 @@ def safe_command(
     ``z_max_m``: floor and ceiling (m, +-inf = none), kept with ``params.alt_margin_m``.
     Returns (3,) with |result| <= max_accel_mps2; equal to ``u`` when no constraint binds.
     """
-    na, ba = altitude_constraints(
-        np.asarray(z_m, float), np.asarray(own_vel_mps, float)[2], z_min_m, z_max_m,
-        max_accel_mps2, params,
-    )
+    ba = _alt_bounds(float(z_m), float(own_vel_mps[2]), float(z_min_m), float(z_max_m),
+                     float(max_accel_mps2), params)
     if _inactive(u_mps2, i, rel_pos_m, own_vel_mps, nbr_vel_mps, collision_distance_m,
                  max_accel_mps2, params, ba):
         return np.array(u_mps2, dtype=float)
+    na = np.stack([_DOWN, _UP])
+    ba = np.array(ba)
     rel = np.array(rel_pos_m, dtype=float)
     n_ag = len(rel)
     rel[i] = np.nan
@@ -318,6 +318,26 @@ def safe_command(
         u_mps2, np.concatenate([n, na]), np.concatenate([b, ba]), max_accel_mps2, params
     )
     return _enforce_hard(out, na, ba, float(max_accel_mps2))
+
+
+def _alt_bounds(
+    z: float, vz: float, z_min: float, z_max: float, amax: float, params: SafetyParams
+) -> tuple[float, float]:
+    """Scalar :func:`altitude_constraints` (the same formulas): (b_floor, b_ceiling)."""
+    vz = _fin(vz)
+    a_z = vertical_brake_mps2(amax, params)
+    out = []
+    for v, gap in ((-vz, z - z_min - params.alt_margin_m), (vz, z_max - params.alt_margin_m - z)):
+        if not math.isfinite(gap):
+            out.append(math.inf)
+        elif v > 0.0:
+            h = gap - v * v / (2.0 * a_z)
+            out.append(max(a_z * (params.gamma_per_s * h / v - 1.0), -amax))
+        elif gap < 0.0:
+            out.append(max(-v, 0.0) * params.gamma_per_s)
+        else:
+            out.append(math.inf)
+    return out[0], out[1]
 
 
 def _fin(x: float) -> float:
