@@ -1,7 +1,10 @@
 """Landing the formation: the pure descent (companion.landing) on a stacked pair and a
-distorted formation, and the phase machine's descent -> handover -> LAND stages."""
+distorted formation, the phase machine's descent -> handover -> LAND stages, and one slow
+multi-process flight (emulator instances 60-63, Zenoh ports 18300-18303)."""
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 import pytest
@@ -197,3 +200,65 @@ def test_landed_during_the_descent_ends_it():
     m.step(_air(t + 1, events=("cmd_land",)))
     s = m.step(PhaseInputs(t_s=t + 5, landed=True))
     assert s.phase == Phase.LANDED and s.ok is False
+
+
+# ---------------------------------------------------------------- real multi-process flight
+STACKED = "tests/missions/stacked_pair_landing.toml"
+LANDING_INSTANCE_BASE = 60  # this file's emulator instances: 60-63
+LANDING_ZENOH_PORT = 18300  # and Zenoh ports 18300-18303
+
+
+@pytest.mark.slow
+def test_stacked_pair_formation_lands_apart_over_the_wire(spawn, tmp_path):
+    """Real `sim-bridge vehicle` processes, real `companion run` processes, Zenoh and MAVSDK
+    on loopback: the formation with agent 4 one metre above agent 1 converges, holds, and
+    lands by the controlled descent; over the whole landing every pair stays >= 0.2 m clear
+    (from the flight logs), agent 1 hands over before agent 4, every agent lands, disarms and
+    exits 0."""
+    import subprocess
+    from pathlib import Path
+
+    from companion.config import load_mission
+    from companion.flightlog import read_log
+    from companion.vehicle.frames import enu_to_geodetic
+    from sim_bridge import report as rpt
+    from tests.conftest import REPO_ROOT
+
+    mission_path = REPO_ROOT / STACKED
+    mission = load_mission(mission_path)
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    for i, a in enumerate(mission.agents):
+        lat, lon, alt = enu_to_geodetic(np.array(a.spawn), mission.mission.origin)
+        spawn("sim-bridge", "vehicle", "--instance", str(LANDING_INSTANCE_BASE + i),
+              "--autopilot", "px4", "--home", f"{lat:.9f},{lon:.9f},{alt:.3f}",
+              "--gcs-port", "0", stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    comps = {}
+    for i, a in enumerate(mission.agents):
+        err = open(logs / f"companion_{a.id}.err", "w")  # noqa: SIM115 - lives with the process
+        comps[a.id] = spawn(
+            "companion", "run", str(mission_path), "--agent", str(a.id),
+            "--mavlink", f"udpin://127.0.0.1:{14540 + LANDING_INSTANCE_BASE + i}",
+            "--log", str(logs), "--zenoh-base-port", str(LANDING_ZENOH_PORT),
+            stdout=err, stderr=subprocess.STDOUT,
+        )
+    deadline = time.monotonic() + 150.0
+    codes = {aid: p.wait(timeout=max(0.1, deadline - time.monotonic()))
+             for aid, p in comps.items()}
+    assert codes == dict.fromkeys(comps, 0), {
+        aid: Path(logs / f"companion_{aid}.err").read_text()[-1500:] for aid in comps}
+    geom = rpt.Geometry.from_spec(mission.formation_spec())
+    run = rpt.load_run(logs, geom)
+    t_land = min(log.t[k] for log in run.logs for k, p in enumerate(log.phases) if p == "LAND")
+    margins = rpt.pair_margins(run.q, geom.collision_m)
+    assert margins[run.t >= t_land].min() >= 0.2, margins[run.t >= t_land].min()
+    handover = {}
+    for aid in comps:
+        ev = [r for r in read_log(logs / f"agent_{aid}.jsonl") if r.get("type") == "event"]
+        names = [e["event"] for e in ev]
+        assert "land_descent" in names, aid
+        hand = [e for e in ev if e["event"] == "land_handover"]
+        assert hand and hand[0]["detail"] == "low and clear: autopilot LAND", (aid, hand)
+        handover[aid] = hand[0]["t"]
+    assert handover[1] < handover[4]
+    assert all(log.last_phase() == "LANDED" for log in run.logs)
