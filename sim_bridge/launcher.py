@@ -140,6 +140,7 @@ def default_timeout_s(mission: Any) -> float:
         + mission.mission.duration_s
         + p.hold_s
         + p.land_timeout_s
+        + (p.land_descent_timeout_s if getattr(p, "land_mode", "direct") == "formation" else 0.0)
         + STARTUP_MARGIN_S
     )
 
@@ -546,7 +547,14 @@ class Launcher:
                 return None
             now = time.monotonic()
             if t_fail is not None and now - t_fail > FAILURE_GRACE_S:
-                return None  # the report names the first failed companion
+                # companions still landing (the formation descent lands one after the other)
+                # may finish: their vehicles are in the air; the deadline still bounds it
+                landing = any(
+                    c.poll() is None and progress.views.get(c.agent) is not None
+                    and progress.views[c.agent].phase == "LAND" for c in comps
+                )
+                if not landing:
+                    return None  # the report names the first failed companion
             if now > deadline_s:
                 phases = ", ".join(f"{i}:{v.phase}" for i, v in progress.views.items())
                 return (
