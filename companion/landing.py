@@ -19,7 +19,10 @@ lands the formation, not the agents one by one:
   safe vertical distance until the footprints are apart;
 - **descent speed**: vertical speed at most ``descent_speed_mps`` (autopilot-like: PX4's
   MPC_LAND_SPEED is 0.7 m/s, ArduCopter's LAND_SPEED 0.5 m/s) towards the handover altitude
-  ``ground_z + handover_alt_m``;
+  ``ground_z + handover_alt_m``; higher than ``high_alt_m`` above the ground and with no
+  footprint overlapping its own, up to ``high_descent_speed_mps`` (both autopilots descend at
+  1.5 m/s above 10 m: PX4 MPC_Z_V_AUTO_DN above MPC_LAND_ALT1, ArduCopter WPNAV_SPEED_DN
+  above LAND_ALT_LOW);
 - **handover**: once at the handover altitude (within ``handover_tol_m``) with no overlapping
   agent below, the agent is ready for the autopilot's LAND (straight down from a clear spot).
 
@@ -53,6 +56,8 @@ class LandingParams:
     vertical_gain: float = 1.0
     speed_gain: float = 2.5
     handover_tol_m: float = 0.15
+    high_alt_m: float = 10.0
+    high_descent_speed_mps: float = 1.5
 
     @classmethod
     def from_phases(cls, phases) -> LandingParams:
@@ -99,6 +104,7 @@ def descent_velocity(
     z_floor = float(ground_z_m) + params.handover_alt_m
     spread = np.zeros(2)
     blocked = False
+    overlap = False
     for j in range(len(rel)):
         if j == i or not np.all(np.isfinite(rel[j])) or not math.isfinite(float(c[j])):
             continue
@@ -112,12 +118,15 @@ def descent_velocity(
                 away = _SPLIT_AXIS * (-1.0 if ids[i] < ids[j] else 1.0)
             spread += params.spread_gain * (clear + params.spread_extra_m - rho) * away
         if rho < clear:
+            overlap = True
             below = (rel[j, 2], ids[j]) < (0.0, ids[i])
             if below:
                 blocked = True
                 z_floor = max(z_floor, z + float(rel[j, 2]) + clear)
-    vz = float(np.clip(params.vertical_gain * (z_floor - z), -params.descent_speed_mps,
-                       params.descent_speed_mps))
+    down = params.descent_speed_mps
+    if not overlap and z - float(ground_z_m) > params.high_alt_m:
+        down = max(down, params.high_descent_speed_mps)
+    vz = float(np.clip(params.vertical_gain * (z_floor - z), -down, params.descent_speed_mps))
     v = np.array([*_clip(spread, params.spread_speed_mps), vz])
     ready = (not blocked) and z <= float(ground_z_m) + params.handover_alt_m \
         + params.handover_tol_m

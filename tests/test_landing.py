@@ -95,6 +95,9 @@ def test_descent_velocity_rules():
     v, ready = descent_velocity(0, ids, np.array([0, 0, 5.0]), rel, c, 0.0)
     np.testing.assert_allclose(v, [0, 0, -DEFAULT_LANDING.descent_speed_mps])
     assert not ready
+    # high up and alone: the autopilots' high-altitude descent speed
+    v, _ = descent_velocity(0, ids, np.array([0, 0, 25.0]), rel, c, 0.0)
+    assert v[2] == pytest.approx(-DEFAULT_LANDING.high_descent_speed_mps)
     # at the handover altitude, nobody below: ready
     v, ready = descent_velocity(0, ids, np.array([0, 0, 1.05]), rel, c, 0.0)
     assert ready and abs(v[2]) < 0.1
