@@ -188,9 +188,10 @@ class Endpoint:
         self.is_px4 = self.flavour == "px4"
         self.real = autopilot.real
         self.streamable = STREAMABLE if self.is_px4 else AP_STREAMABLE
-        if self.real and self.is_px4:  # PX4 keeps its home in float32 parameters
+        if self.is_px4:
             params.set("SIH_LOC_LAT0", float(home[0]))
             params.set("SIH_LOC_LON0", float(home[1]))
+        if self.real and self.is_px4:  # PX4 keeps its home in float32 parameters
             self.home = (float(np.float32(home[0])), float(np.float32(home[1])), self.home[2])
         dialect = common_dialect if self.is_px4 else apm_dialect
         self.M = dialect
