@@ -20,6 +20,15 @@ reports those through the events protocol); PX4's home comes from the float32 pa
 SIH_LOC_LAT0/LON0 (steps of ~0.4 m in latitude). Fast timing: healthy from the start, every
 change in a HEARTBEAT at once, double-precision home.
 
+What MAVSDK's ``health()`` reads (``telemetry_impl.cpp``), hence what the warm-up drives:
+``is_local_position_ok`` turns true on any LOCAL_POSITION_NED and is then overwritten by each
+SYS_STATUS (GPS present and healthy) or, once an EKF_STATUS_REPORT arrived (ArduPilot, after
+``set_rate_health``), by its flags (POS_HORIZ_REL, or PRED_POS_HORIZ_REL while disarmed);
+``is_global_position_ok`` likewise from the GPS bit or POS_HORIZ_ABS / PRED_POS_HORIZ_ABS;
+``is_home_position_ok`` from the first HOME_POSITION; ``is_armable`` from the SYS_STATUS
+PREARM_CHECK health bit; GPS_RAW_INT only feeds ``gps_info``. So with real timing no position,
+global position or home is sent before the estimator has one.
+
 Frames: LOCAL_POSITION_NED is NED metres from the vehicle's home; GLOBAL_POSITION_INT is the
 home's geodetic position plus that offset (pymap3d), ``relative_alt`` above home.
 """
