@@ -98,7 +98,7 @@ def probe(autopilot: str, timing: str, instance: int, fly: bool = True) -> Timin
     try:
         m = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
         m.add_any_connection(f"udpin://127.0.0.1:{14540 + instance}")
-        system = m.first_autopilot(10.0)
+        system = m.first_autopilot(30.0)  # process start-up is slow on a loaded machine
         if system is None:
             raise RuntimeError("MAVSDK: no autopilot")
         res.connect_s = time.monotonic() - t_start
