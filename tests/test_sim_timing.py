@@ -23,6 +23,9 @@ from sim_bridge.autopilot import AP_WARMUP, PX4_WARMUP
 from sim_bridge.vehicle import EmulatedVehicle, resolve_timing
 
 DT = 1.0 / 250.0
+# This file's emulator instances are BASE..BASE+9 (the range assigned to this work). Note that
+# instance I sends to 14540+I: for I >= 40 that is instance (I-40)'s bind port.
+BASE = 50
 
 
 class Sim:
@@ -89,7 +92,7 @@ def test_warmup_stages_ordered_as_measured() -> None:
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_arming_refused_until_armable(autopilot: str) -> None:
-    s = Sim(50, autopilot, "real")
+    s = Sim(BASE + 0, autopilot, "real")
     try:
         s.run_until(lambda: s.t > 1.0, 2.0)
         r = s.a.arm(s.t)
@@ -101,7 +104,7 @@ def test_arming_refused_until_armable(autopilot: str) -> None:
 
 
 def test_fast_timing_is_ready_at_once() -> None:
-    s = Sim(50, "ardupilot", "fast")
+    s = Sim(BASE + 0, "ardupilot", "fast")
     try:
         assert s.run_until(s.healthy, 1.0) < 0.01
     finally:
@@ -112,7 +115,7 @@ def test_px4_takeoff_profile_real_and_its_parameters() -> None:
     """TAKEOFF to 5 m crosses 4 m in 7.2-8.0 s on PX4 SIH (within 10 %), then HOLD; the time
     comes from COM_SPOOLUP_TIME, MPC_TKO_RAMP_T and MPC_TKO_SPEED (halving the ramp and
     doubling the speed shortens it)."""
-    s = Sim(50, "px4", "real")
+    s = Sim(BASE + 0, "px4", "real")
     try:
         t4 = s.takeoff()
         assert 0.9 * 7.2 <= t4 <= 1.1 * 8.0, t4
@@ -120,14 +123,14 @@ def test_px4_takeoff_profile_real_and_its_parameters() -> None:
         s.run_until(lambda: s.a.mode == "HOLD", 5.0)
     finally:
         s.close()
-    s = Sim(51, "px4", "real")
+    s = Sim(BASE + 1, "px4", "real")
     try:
         s.v.params.set("MPC_TKO_SPEED", 3.0)
         s.v.params.set("MPC_TKO_RAMP_T", 1.5)
         assert s.takeoff() < 0.8 * t4
     finally:
         s.close()
-    s = Sim(52, "px4", "fast")
+    s = Sim(BASE + 2, "px4", "fast")
     try:
         assert s.takeoff() < 0.6 * t4  # fast keeps the old, quicker take-off
     finally:
@@ -136,7 +139,7 @@ def test_px4_takeoff_profile_real_and_its_parameters() -> None:
 
 def test_ardupilot_takeoff_profile_real() -> None:
     """GUIDED take-off to 5 m crosses 4 m in ~6.1 s on ArduCopter (within 12 %), stays GUIDED."""
-    s = Sim(50, "ardupilot", "real")
+    s = Sim(BASE + 0, "ardupilot", "real")
     try:
         t4 = s.takeoff()
         assert 0.88 * 6.1 <= t4 <= 1.12 * 6.1, t4
@@ -150,7 +153,7 @@ def test_landing_detector_and_disarm_delay(autopilot: str) -> None:
     """Touchdown -> landed: PX4 LNDMC_TRIG_TIME x 5/3, ArduCopter 1 s; landed -> disarmed:
     PX4 COM_DISARM_LAND (2 s), ArduCopter MOT_SPOOL_TIME (0.5 s) in LAND; the descent has
     PX4's final crawl (MPC_LAND_CRWL below MPC_LAND_ALT3)."""
-    s = Sim(50, autopilot, "real")
+    s = Sim(BASE + 0, autopilot, "real")
     try:
         s.takeoff()
         s.run_until(lambda: abs(s.v.state_ned().vel_ned_mps[2]) < 0.05 and s.height() > 4.5,
@@ -179,9 +182,9 @@ def test_landing_detector_and_disarm_delay(autopilot: str) -> None:
 def test_px4_home_is_float32_with_real_timing() -> None:
     """PX4 keeps its home in float32 SIH_LOC_LAT0/LON0: ~0.4 m steps in latitude."""
     lat, lon = 47.3977421234, 8.5455941234
-    real = EmulatedVehicle(50, "px4", home=(lat, lon, 488.0), gcs_port=0, timing="real")
-    fast = EmulatedVehicle(51, "px4", home=(lat, lon, 488.0), gcs_port=0, timing="fast")
-    ardu = EmulatedVehicle(52, "ardupilot", home=(lat, lon, 488.0), gcs_port=0, timing="real")
+    real = EmulatedVehicle(BASE + 0, "px4", home=(lat, lon, 488.0), gcs_port=0, timing="real")
+    fast = EmulatedVehicle(BASE + 1, "px4", home=(lat, lon, 488.0), gcs_port=0, timing="fast")
+    ardu = EmulatedVehicle(BASE + 2, "ardupilot", home=(lat, lon, 488.0), gcs_port=0, timing="real")
     try:
         h = real.endpoint.home
         assert h[0] == float(np.float32(lat)) and h[1] == float(np.float32(lon))
@@ -246,9 +249,9 @@ def _armed_heartbeat_timing(instance: int, autopilot: str, timing: str) -> tuple
 def test_px4_armed_flag_rides_the_1hz_heartbeat() -> None:
     """Real PX4: the armed flag shows 0-1 s after the ACK, on the HEARTBEAT's own 1 Hz
     schedule (not an extra HEARTBEAT); fast timing sends it at once."""
-    delay, interval = _armed_heartbeat_timing(53, "px4", "real")
+    delay, interval = _armed_heartbeat_timing(BASE + 3, "px4", "real")
     assert 0.0 <= delay <= 1.1 and 0.85 <= interval <= 1.15, (delay, interval)
-    delay, interval = _armed_heartbeat_timing(54, "px4", "fast")
+    delay, interval = _armed_heartbeat_timing(BASE + 4, "px4", "fast")
     assert delay < 0.1 and interval < 0.95, (delay, interval)
 
 
@@ -257,7 +260,7 @@ def test_px4_real_flight_over_mavsdk() -> None:
     """MAVSDK sees PX4 SIH's timing: healthy 4-6 s after start, armed 0-1 s after the ACK,
     take-off to 4 m in 7.2-8.0 s (+-10 %) then HOLD, LAND seen within 1 s, disarmed 2 s after
     on-ground (COM_DISARM_LAND + the 1 Hz HEARTBEAT), no STATUSTEXT, imu/health/raw_imu accepted."""
-    r = probe("px4", "real", 55)
+    r = probe("px4", "real", BASE + 5)
     # from the first HEARTBEAT (process start-up cost excluded: it depends on the machine load)
     assert 3.5 <= r.healthy_s - r.connect_s <= 5.5, r
     assert 0.0 <= r.armed_seen_s <= 1.1, r
@@ -275,7 +278,7 @@ def test_ardupilot_real_flight_over_mavsdk() -> None:
     """MAVSDK sees ArduCopter SITL's timing: armable at ~23 s, position (so healthy) only at
     ~41 s, take-off to 4 m in ~6.1 s staying GUIDED (MAVSDK: OFFBOARD), LAND seen at once,
     disarmed ~1 s after on-ground, many STATUSTEXTs (24 measured), rates accepted."""
-    r = probe("ardupilot", "real", 56)
+    r = probe("ardupilot", "real", BASE + 6)
     assert 21.0 <= r.armable_s - r.connect_s <= 25.0, r
     assert 39.0 <= r.healthy_s - r.connect_s <= 44.0, r
     assert r.local_ok_s - r.connect_s >= 39.0, r  # no position before the EKF origin is set
@@ -291,7 +294,7 @@ def test_ardupilot_real_flight_over_mavsdk() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("autopilot", "inst"), [("px4", 57), ("ardupilot", 58)])
+@pytest.mark.parametrize(("autopilot", "inst"), [("px4", BASE + 7), ("ardupilot", BASE + 8)])
 def test_fast_timing_healthy_in_about_a_second(autopilot: str, inst: int) -> None:
     r = probe(autopilot, "fast", inst, fly=False)
     assert r.healthy_s - r.connect_s <= 1.0, r
@@ -302,7 +305,7 @@ def test_fast_timing_healthy_in_about_a_second(autopilot: str, inst: int) -> Non
 
 
 def test_vehicle_cli_rejects_unknown_timing(spawn) -> None:
-    proc = spawn("sim-bridge", "vehicle", "--instance", "59", "--timing", "slow")
+    proc = spawn("sim-bridge", "vehicle", "--instance", str(BASE + 9), "--timing", "slow")
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 2
     assert err.strip().count("\n") == 0 and "--timing" in err and "auto, real or fast" in err
@@ -345,13 +348,13 @@ def test_default_run_bound_covers_ardupilot_start() -> None:
 def test_fly_paper_tetrahedron_ardupilot_real_timing(tmp_path, monkeypatch) -> None:
     """`sim-bridge fly` of the paper mission on ArduCopter with real timing (41 s EKF start-up,
     real take-off/landing) succeeds with the default phase timeouts (~80 s wall). Instances
-    50-53 (the launcher's 0..39 rule is lifted for this test's private port range only)."""
+    BASE..BASE+3 (the launcher's 0..39 rule is lifted for this test's private range only)."""
     from sim_bridge import launcher
 
-    monkeypatch.setattr(launcher, "MAX_INSTANCE", 59)
+    monkeypatch.setattr(launcher, "MAX_INSTANCE", max(launcher.MAX_INSTANCE, BASE + 9))
     res = launcher.fly(launcher.FlyOptions(
         mission_path=Path("configs/paper_tetrahedron.toml"), out_dir=tmp_path / "run",
-        autopilot="ardupilot", response="ideal", timing="real", instance_base=50,
+        autopilot="ardupilot", response="ideal", timing="real", instance_base=BASE,
         zenoh_base_port=18200, progress="off", plots=False), echo=lambda s: None)
     rep = res.report
     assert res.exit_code == 0 and rep["success"], rep.get("reason")
