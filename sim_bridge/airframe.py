@@ -44,20 +44,21 @@ class Airframe:
         autopilot: str = "px4",
         bias_enu_mps2: tuple[float, float, float] | None = None,
         bias_key: int = 0,
+        bias_seed: int = 0,
     ) -> None:
         """A vehicle at rest on the ground at its home, heading ``yaw_rad`` (ENU, from east, CCW).
 
         ``response``: a name of :data:`flightmodel.response.RESPONSES` ("ideal": the paper's
         linearization; "realistic": like ``autopilot``'s real autopilot, "px4_sih" or
         "arducopter"). ``bias_enu_mps2``: the vehicle's realisation bias [m/s^2 ENU]; None =
-        the response's seeded draw for ``bias_key`` (the emulator instance). Raises ValueError
-        on bad parameters.
+        the response's draw for element ``bias_key`` (the emulator instance) of a run seeded
+        ``bias_seed``. Raises ValueError on bad parameters.
         """
         self.params = params or QuadParams()
         self.params.validate()
         self.response_name = response
         self._response = make_response(response, autopilot, bias_enu_mps2, bias_key,
-                                       self.params.g_mps2)
+                                       self.params.g_mps2, bias_seed)
         self._lin = Linearization(self.params)
         p = self.params
         self._inv_m = 1.0 / p.mass_kg

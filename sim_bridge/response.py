@@ -81,18 +81,23 @@ def make_response(
     bias_enu: Vec3 | None = None,
     key: int = 0,
     g_mps2: float = 9.81,
+    seed: int = 0,
 ) -> ResponseModel:
     """The response model called ``name`` (one of :data:`RESPONSES`) for ``autopilot``.
 
-    ``bias_enu``: this vehicle's realisation bias [m/s^2 ENU]; None = the seeded draw for
-    ``key`` (zero for ``ideal`` and ``arducopter``). ValueError on a bad name.
+    ``bias_enu``: this vehicle's realisation bias [m/s^2 ENU]; None = the draw for element
+    ``key`` of a run seeded ``seed`` (zero for ``ideal`` and ``arducopter``). ValueError on a
+    bad name.
     """
     params = response_params(name, autopilot)
     if g_mps2 != params.g_mps2:
         import dataclasses
 
         params = dataclasses.replace(params, g_mps2=g_mps2)
-    bias = vehicle_bias(params, key) if bias_enu is None else tuple(float(b) for b in bias_enu)
+    if bias_enu is None:
+        bias = vehicle_bias(params, key, seed)
+    else:
+        bias = (float(bias_enu[0]), float(bias_enu[1]), float(bias_enu[2]))
     if params.passthrough and params.drag_per_s == 0.0 and not any(bias):
         return IdealResponse()
     return ScalarResponse(params, bias)  # type: ignore[return-value]

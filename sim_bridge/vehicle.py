@@ -48,18 +48,21 @@ class EmulatedVehicle:
         api_bind_port: int | None = None,
         gcs_bind_port: int | None = None,
         response_bias_enu: tuple[float, float, float] | None = None,
+        response_seed: int = 0,
     ) -> None:
         """Create and bind the vehicle (raises OSError when a port is taken, ValueError on
         bad arguments). ``response``: a name of :data:`flightmodel.response.RESPONSES`
         ("realistic" follows ``autopilot``); ``response_bias_enu``: the realisation bias
-        [m/s^2 ENU], None = the response's seeded draw for this instance."""
+        [m/s^2 ENU], None = the response's draw for this instance in a run seeded
+        ``response_seed``."""
         if instance < 0:
             raise ValueError("instance must be >= 0")
         self.instance = instance
         self.sysid = instance + 1
         self.params = ParamTable.for_autopilot(autopilot, self.sysid)
         self.airframe = Airframe(response=response, autopilot=autopilot,
-                                 bias_enu_mps2=response_bias_enu, bias_key=instance)
+                                 bias_enu_mps2=response_bias_enu, bias_key=instance,
+                                 bias_seed=response_seed)
         self.autopilot = Autopilot(autopilot, self.params, home_alt_amsl_m=home[2])
         self.endpoint = Endpoint(instance, self.autopilot, self.params, home, gcs_port,
                                  api_target_port, api_bind_port, gcs_bind_port)
