@@ -3,7 +3,8 @@
 Measures, on this machine, in one Python process:
 1. microseconds of CPU per simulated second for one vehicle (500 Hz RK4 physics with the
    linearization re-evaluated every substep), for autopilot ticks of 250 Hz and 50 Hz and for
-   both response models, and the percent of one core that is at real time;
+   the ideal, realistic (px4 flavour: px4_sih) and arducopter responses, and the percent of one
+   core that is at real time;
 2. the same physics written with small numpy arrays (state as a (12,) array) instead of
    tuples of floats, to justify the choice of plain floats on the hot path;
 3. how many airframes one process can step in real time: the estimate 1 s / (cost of one
