@@ -11,9 +11,12 @@ overrun of more than one period the schedule restarts from now instead of bursti
 5. the command: FORMATION/HOLD: ``agent_control`` -> ``saturate`` (repulsion first) -> + motion
    reference (added to the damping term, before saturation); GOTO_START/READY: a speed-limited
    PD to the start point with the law's repulsive terms kept first; failsafe hold / emergency
-   from the supervisor; then, on every path, the braking-distance safety filter
+   from the supervisor; LAND (controlled descent): :mod:`companion.landing` through a speed
+   loop, repulsion first, until the autopilot's LAND takes over; then, on every path, the
+   braking-distance safety filter
    (:func:`companion.formation.safety.safe_command`, with the neighbours' positions and
-   velocities from their state messages, fresh or stale) -> ``set_acceleration_enu``;
+   velocities from their state messages, fresh or stale, and the geofence altitudes as floor
+   and ceiling) -> ``set_acceleration_enu``;
 6. the flight log line (state every step in flying phases, 10 Hz otherwise).
 
 Slow one-shot actions (connect, arm, take-off, offboard start, land, hold) run as separate
@@ -33,7 +36,10 @@ from typing import Any
 
 import numpy as np
 
-from companion import guidance
+from companion import guidance, landing
+from companion.control import command as flown
+from companion.control.setup import flight_setup
+from companion.convergence import ConvergenceRule, ConvergenceTracker
 from companion.flightlog import FlightLog
 from companion.formation.safety import DEFAULT_SAFETY, SafetyParams, safe_command
 from companion.phases import (
@@ -117,9 +123,18 @@ class Agent:
         d_row = np.asarray(self.spec.desired_distance_m, dtype=float)[self.index]
         self.obstacle_range = np.where(np.isfinite(d_row), d_row, big_r)
         self.zenoh_base_port = zenoh_base_port
+        # the flown command (companion.control): gains, schedule, observer state
+        self.flight = flight_setup(mission)
+        self.cmd_state = flown.CommandState.zeros()
+        self._obs_v: np.ndarray | None = None
+        self._bias = np.zeros(3)
+        self._known_vel = np.full((self.spec.n, 3), np.nan)
+        self._motion_t0: float | None = None
         self.log = FlightLog(log_dir, self.agent_id)
         self._link = link
         self._mesh = mesh
+        self.convergence = ConvergenceTracker(ConvergenceRule.from_phases(mission.phases))
+        self.landing = landing.LandingParams.from_phases(mission.phases)
         self.timeouts = PhaseTimeouts.from_mission(mission)
         self.machine = PhaseMachine(self.agent_id, self.ids, self.timeouts)
         self.supervisor = Supervisor(
@@ -360,6 +375,16 @@ class Agent:
         for e in link.events() if hasattr(link, "events") else ():
             self._event("link_" + e if not e.startswith("link") else e, e)
 
+        # the flown command's observer: runs while the companion commands the vehicle
+        commanding = self._offboard_ok and not self._stopped_commanding
+        self._obs_v, self._bias = None, np.zeros(3)
+        if pos is not None and commanding and self.flight.params.flight:
+            self._obs_v, self._bias = flown.observer_step(
+                self.cmd_state, pos, vel, min(period_s, 0.2), self.flight.params)
+        elif not commanding:
+            flown.reset(self.cmd_state)
+        self._known_vel = known_vel
+
         # control terms (needed for the supervisor's margin and for the command)
         terms = None
         rel = None
@@ -397,13 +422,16 @@ class Agent:
         conv_d = conv_v = None
         own_conv = False
         if rel is not None and self.phase in (Phase.FORMATION, Phase.HOLD):
-            own_conv, conv_d, conv_v = guidance.own_convergence(
+            _, conv_d, conv_v = guidance.own_convergence(
                 self.spec,
                 self.index,
                 rel,
                 float(self.ph.converged_distance_tol),
                 float(self.ph.converged_volume_tol),
             )
+            own_conv = self.convergence.update(t0, *guidance.own_errors(self.spec, self.index, rel))
+        else:
+            self.convergence.reset()
         if own_conv:
             health |= Health.CONVERGED
         converged[self.agent_id] = own_conv
@@ -445,8 +473,9 @@ class Agent:
 
         # publish own state (after the phase update, so peers see the current phase)
         if pos is not None:
+            pub_v = self._obs_v if self._obs_v is not None else vel
             try:
-                mesh.publish(mesh.next_state(pos, vel, self.phase, health))
+                mesh.publish(mesh.next_state(pos, pub_v, self.phase, health))
             except ValueError:
                 pass
 
@@ -462,14 +491,27 @@ class Agent:
                     except Exception:  # noqa: BLE001 - link may be gone
                         pass
                 self._offboard_ok = False
-        elif flying and self._offboard_ok and terms is not None and pos is not None:
-            u = self._command(step.control, sv, terms, rel, pos, vel, closest)
+        elif step.control == Control.LAND and not (
+            self._offboard_ok and terms is not None and pos is not None
+        ):
+            self._events.append("descent_fault")  # next step: plain LAND
+        elif (flying or step.control == Control.LAND) and self._offboard_ok \
+                and terms is not None and pos is not None:
+            z_min = float(self.lim.geofence_min_alt_m)
+            if step.control == Control.LAND:
+                u = self._descent_command(terms, pos, vel, peer_info, link)
+                z_min = float(self.spawn[2])  # the ground: the descent goes below the fence
+            else:
+                u = self._command(step.control, sv, terms, rel, pos, vel, closest)
+            own_v = self._obs_v if self._obs_v is not None else vel
             u = safe_command(
-                u, self.index, known_rel, vel, known_vel, self.c_row,
+                u, self.index, known_rel, own_v, known_vel, self.c_row,
                 float(self.lim.max_accel_mps2), self.safety,
+                z_m=float(pos[2]), z_min_m=z_min, z_max_m=float(self.lim.geofence_max_alt_m),
             )
             try:
                 await link.set_acceleration_enu(u)
+                flown.sent(self.cmd_state, u)
                 self.setpoints_sent += 1
             except Exception as e:  # noqa: BLE001 - the supervisor sees the fault next step
                 self._setpoint_errors += 1
@@ -516,6 +558,28 @@ class Agent:
             return bool(step.ok), step.reason or self.phase.name
         return None
 
+    def _descent_command(
+        self, terms: Any, pos: np.ndarray, vel: np.ndarray, peers: dict, link: Any
+    ) -> np.ndarray:
+        """LAND, controlled descent (:mod:`companion.landing`): the descent velocity through
+        the speed loop, the law's repulsion first. Reports ``descent_done`` when low and clear,
+        ``descent_fault`` when the autopilot left offboard."""
+        rel_last = np.full((self.spec.n, 3), np.nan)  # last known positions, any age
+        for pid, info in peers.items():
+            if info.pos_enu_m is not None:
+                rel_last[self.spec.index(pid)] = np.asarray(info.pos_enu_m, float) - pos
+        v_des, ready = landing.descent_velocity(
+            self.index, self.ids, pos, rel_last, self.c_row, float(self.spawn[2]), self.landing
+        )
+        fault = link.fault() or ""
+        if fault.startswith("offboard_lost"):
+            self._events.append("descent_fault")
+        elif ready:
+            self._events.append("descent_done")
+        amax = float(self.lim.max_accel_mps2)
+        a = landing.descent_accel(v_des, vel, amax, self.landing)
+        return guidance.with_repulsion(np.asarray(terms.repulsive, float), a, amax)
+
     def _command(
         self,
         control: Control,
@@ -544,13 +608,16 @@ class Agent:
         if sv.override == Override.EMERGENCY:
             away = -rel[closest] if closest is not None else None
             return guidance.emergency_accel(rep, terms.damping, away, amax)
+        v_obs = self._obs_v if self._obs_v is not None else vel
         if sv.override == Override.HOLD and sv.hold_point is not None:
-            pd = guidance.point_pd_accel(sv.hold_point, pos, vel, vmax, amax)
+            pd = guidance.point_pd_accel(sv.hold_point, pos, v_obs, vmax, amax) - self._bias
             return guidance.with_repulsion(rep, pd, amax)
         if control == Control.GOTO_START:
-            pd = guidance.point_pd_accel(self.start, pos, vel, vmax, amax)
+            pd = guidance.point_pd_accel(self.start, pos, v_obs, vmax, amax) - self._bias
             return guidance.with_repulsion(rep, pd, amax)
-        # formation: the paper's law; the motion reference rides on the damping term
+        if self.flight.params.flight:
+            return self._flown_formation(rel, pos, v_obs, sv)
+        # formation, law = "paper": the paper's law; the motion reference rides on the damping
         from companion.formation import saturate
 
         if self._motion_active and np.any(self.motion != 0.0):
@@ -564,6 +631,45 @@ class Agent:
                 nonneighbour_repulsion=terms.nonneighbour_repulsion + (rep - terms.repulsive),
             )
         return np.asarray(saturate(terms, amax), dtype=float)
+
+    def _flown_formation(self, rel: np.ndarray, pos: np.ndarray, v_obs: np.ndarray,
+                         sv: Any) -> np.ndarray:
+        """The flown formation command (companion.control): the law from this agent's view
+        (:func:`view_control_parts`, the function the flight-model simulator calls), the
+        anchor, then :func:`formation_command`. ENU m/s^2, before the safety filter."""
+        from companion.formation.law import view_control_parts
+
+        fs = self.flight
+        q_seen = pos + rel  # NaN rows: not seen (stale or unknown)
+        q_seen[self.index] = pos
+        q_own = np.where(np.isfinite(q_seen), q_seen, 0.0)
+        v_seen = np.where(np.isfinite(self._known_vel), self._known_vel, 0.0)
+        v_seen[self.index] = v_obs
+        rep, res = view_control_parts(self.spec, fs.gains, q_own[None], q_seen[None],
+                                      v_seen[None], v_seen[None])
+        rep_i, res_i = rep[0, self.index], res[0, self.index]
+        if sv.obstacles:  # lost agents' last positions keep repelling
+            ids = list(sv.obstacles)
+            idx = [self.spec.index(i) for i in ids]
+            pts = np.array([sv.obstacles[i] - pos for i in ids])
+            rep_i = rep_i + guidance.obstacle_repulsion(
+                pts, self.c_row[idx], self.obstacle_range[idx], float(fs.gains.k_r),
+                float(fs.gains.barrier_epsilon_m))
+        anchor_pt = fs.anchor_m
+        v_ref = None
+        if self._motion_active and np.any(self.motion != 0.0):
+            now = time.monotonic()
+            if self._motion_t0 is None:
+                self._motion_t0 = now
+            anchor_pt = anchor_pt + self.motion * (now - self._motion_t0)
+            v_ref = self.motion
+        anc = None
+        if fs.params.anchor == "centroid" and np.isfinite(q_seen).all():
+            anc = flown.anchor_accel(q_seen.mean(axis=0), anchor_pt, fs.params.k_anchor)
+        return np.asarray(
+            flown.formation_command(rep_i, res_i, v_obs, self._bias, anc, fs.params, v_ref),
+            dtype=float,
+        )
 
 
 def _agent_control(spec, gains, i, rel, vel):
