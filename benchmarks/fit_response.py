@@ -38,22 +38,39 @@ from flightmodel.response import ARDUCOPTER as AC_PARAMS  # noqa: E402
 from flightmodel.response import PX4_SIH, PointMassBatch, ResponseParams  # noqa: E402
 
 
-def fit_px4(top: int) -> tuple[ResponseParams, np.ndarray]:
-    """Grid over (drag, lag), bias by linear least squares; prints the best candidates."""
+def px4_candidate(drag: float, lag: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """Cost, fitted probe-vehicle bias (ENU), figures with it and without it, for px4_sih with
+    ``drag`` [1/s] and ``lag`` [s]."""
     tol = tolerance(PX4_TRUTH)
     unit = 0.1
     biases = np.array([[0, 0, 0], [unit, 0, 0], [0, unit, 0], [0, 0, unit]], float)
+    p = dataclasses.replace(PX4_SIH, drag_per_s=float(drag), lag_s=float(lag))
+    f = point_mass_figures(lambda: PointMassBatch(p, (4,), bias_enu=biases))
+    m0 = f[0]
+    sens = (f[1:] - m0).T / unit  # (8 figures, 3 bias components)
+    b, *_ = np.linalg.lstsq(sens / tol[:, None], (PX4_TRUTH - m0) / tol, rcond=None)
+    m = m0 + sens @ b
+    e = (m - PX4_TRUTH) / tol
+    return float(e @ e), b, m, m0
+
+
+def arducopter_candidate(jerk: float, lag: float, drag: float) -> tuple[float, np.ndarray]:
+    """Cost and figures of arducopter with ``jerk`` [m/s^3], ``lag`` [s], ``drag`` [1/s]."""
+    p = dataclasses.replace(AC_PARAMS, jerk_max_hor_mps3=jerk, jerk_max_vert_mps3=jerk,
+                            lag_s=lag, drag_per_s=drag)
+    m = point_mass_figures(lambda: PointMassBatch(p, ()))
+    e = (m - ARDUCOPTER) / tolerance(ARDUCOPTER)
+    return float(e @ e), m
+
+
+def fit_px4(top: int) -> tuple[ResponseParams, np.ndarray]:
+    """Grid over (drag, lag), bias by linear least squares; prints the best candidates."""
+    tol = tolerance(PX4_TRUTH)
     rows = []
     for drag in np.round(np.arange(0.6, 1.41, 0.1), 3):
         for lag in np.round(np.arange(0.0, 0.41, 0.05), 3):
-            p = dataclasses.replace(PX4_SIH, drag_per_s=float(drag), lag_s=float(lag))
-            f = point_mass_figures(lambda p=p: PointMassBatch(p, (4,), bias_enu=biases))
-            m0 = f[0]
-            sens = (f[1:] - m0).T / unit  # (8 figures, 3 bias components)
-            b, *_ = np.linalg.lstsq(sens / tol[:, None], (PX4_TRUTH - m0) / tol, rcond=None)
-            m = m0 + sens @ b
-            e = (m - PX4_TRUTH) / tol
-            rows.append((float(e @ e), float(drag), float(lag), b, m, m0))
+            cost, b, m, m0 = px4_candidate(float(drag), float(lag))
+            rows.append((cost, float(drag), float(lag), b, m, m0))
     rows.sort(key=lambda r: r[0])
     print("px4_sih vs PX4 SIH truth: best (drag, lag) with the fitted probe-vehicle bias")
     print("| cost | drag 1/s | lag s | bias E, N, U m/s^2 (|hor|) | max |err|/tol |")
@@ -77,11 +94,8 @@ def fit_arducopter(top: int) -> ResponseParams:
     for jerk in (3.0, 4.0, 5.0, 5.5, 6.0, 6.5, 7.0, 8.0, 10.0, math.inf):
         for lag in (0.0, 0.05, 0.1, 0.15):
             for drag in (0.0, 0.02, 0.05, 0.1):
-                p = dataclasses.replace(AC_PARAMS, jerk_max_hor_mps3=jerk,
-                                        jerk_max_vert_mps3=jerk, lag_s=lag, drag_per_s=drag)
-                m = point_mass_figures(lambda p=p: PointMassBatch(p, ()))
-                e = (m - ARDUCOPTER) / tol
-                rows.append((float(e @ e), jerk, lag, drag, m))
+                cost, m = arducopter_candidate(jerk, lag, drag)
+                rows.append((cost, jerk, lag, drag, m))
     rows.sort(key=lambda r: r[0])
     print("\narducopter vs ArduCopter SITL: best (jerk, lag, drag)")
     print("| cost | jerk m/s^3 | lag s | drag 1/s | max |err|/tol |")

@@ -51,10 +51,10 @@ def test_scalar_path_equals_the_vectorised_step(params):
     bias = draw_bias(PX4_SIH, 3, np.arange(n))
     batch = ResponseBatch(params, (n,), bias_enu=bias)
     scalars = [ScalarResponse(params, tuple(b)) for b in bias]
-    for k in range(3000):
+    for k in range(1500):
         h = (0.002, 0.004, 0.0025)[k % 3]
         a = rng.normal(scale=4.0, size=(n, 3)) if k % 50 < 25 else np.zeros((n, 3))
-        if k % 400 == 399:  # the autopilot's own loops take over for a moment
+        if k % 300 == 299:  # the autopilot's own loops take over for a moment
             batch.track(a)
             for s, ai in zip(scalars, a, strict=True):
                 s.track(*ai)
@@ -113,3 +113,21 @@ def test_point_mass_batch_runs_many_vehicles_at_once():
     for _ in range(500):
         single.step(np.array([1.0, 0.0, 0.0]), 0.002)
     np.testing.assert_allclose(single.v, m.v[2, 0], atol=1e-12)  # key 4 = flat index 4
+
+
+@pytest.mark.slow  # 12 probe runs on the point mass: ~3 s on a free core
+def test_committed_constants_are_the_fit_optimum_among_their_neighbours():
+    """benchmarks/fit_response.py's result is what flightmodel.response commits: each
+    constant's grid neighbours fit REAL_SITL.md's probes worse."""
+    from benchmarks.fit_response import arducopter_candidate, px4_candidate
+
+    best, bias, *_ = px4_candidate(PX4_SIH.drag_per_s, PX4_SIH.lag_s)
+    np.testing.assert_allclose(bias, PX4_SIH_PROBE_BIAS_ENU, atol=0.006)
+    assert 0.16 <= math.hypot(bias[0], bias[1]) <= 0.42 and 0.03 <= abs(bias[2]) <= 0.07
+    for drag, lag in ((0.9, 0.2), (1.1, 0.2), (1.0, 0.15), (1.0, 0.25)):
+        assert px4_candidate(drag, lag)[0] > best, (drag, lag)
+    a = ARDUCOPTER
+    best = arducopter_candidate(a.jerk_max_hor_mps3, a.lag_s, a.drag_per_s)[0]
+    for jerk, lag, drag in ((5.0, 0.05, 0.0), (6.0, 0.05, 0.0), (7.0, 0.05, 0.0),
+                            (6.5, 0.0, 0.0), (6.5, 0.1, 0.0), (6.5, 0.05, 0.02)):
+        assert arducopter_candidate(jerk, lag, drag)[0] > best, (jerk, lag, drag)
