@@ -5,6 +5,7 @@ For each response (ideal, realistic) the px4 flavour (instance 40) and the ardup
 real MAVSDK client (``benchmarks/probe_mavsdk.py``). The px4 flavour's realistic response is
 flown twice: with the bias fitted for REAL_SITL's probe vehicle (the truth figures are that
 vehicle's) and with the instance's own seeded bias (``--response-bias auto``, the default).
+Every vehicle runs with ``--estimate none --timing fast`` (the response alone, quick start).
 Prints a Markdown table: emulator vs REAL_SITL.md, and the figures outside the test tolerance.
 
 Usage: python3 benchmarks/bench_probe.py
@@ -37,6 +38,9 @@ from flightmodel.response import PX4_SIH_PROBE_BIAS_ENU  # noqa: E402
 
 _E, _N, _U = PX4_SIH_PROBE_BIAS_ENU
 PROBE_BIAS = f"--response-bias={_N},{_E},{-_U}"
+COMMON = ["--estimate", "none", "--timing", "fast"]
+"""The probe measures the response: no estimate errors (PX4's figures are ground truth), fast
+start-up."""
 
 
 def fly(flavour: str, instance: int, options: list[str]) -> tuple[np.ndarray, str]:
@@ -44,7 +48,7 @@ def fly(flavour: str, instance: int, options: list[str]) -> tuple[np.ndarray, st
     env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
         [sys.executable, "-m", "sim_bridge", "vehicle", "--instance", str(instance),
-         "--autopilot", flavour, "--gcs-port", "0", *options],
+         "--autopilot", flavour, "--gcs-port", "0", *options, *COMMON],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         ready = ""

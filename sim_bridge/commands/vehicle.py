@@ -34,8 +34,8 @@ def add_vehicle_options(p: argparse.ArgumentParser) -> None:
                    "(like the flavour's real autopilot), px4_sih or arducopter")
     p.add_argument("--response-bias", default="auto", metavar="auto|none|N,E,D",
                    help="realisation bias of the accel setpoints in m/s^2 (NED): auto = the "
-                   "response's seeded per-instance draw (px4_sih: 0.16-0.42 horizontal), none "
-                   "= 0, or explicit components")
+                   "response's draw for this instance and --seed (px4_sih: 0.16-0.42 "
+                   "horizontal), none = 0, or explicit components (--response-bias=N,E,D)")
     p.add_argument("--timing", default="auto", metavar="auto|real|fast",
                    help="start-up and switch timing: real = like the real autopilot (PX4 healthy "
                    "after ~4 s, ArduCopter after ~41 s, real take-off/landing profiles), fast = "
@@ -48,8 +48,8 @@ def add_vehicle_options(p: argparse.ArgumentParser) -> None:
                    help="state-estimate error model (default auto: none with the ideal "
                    "response, the flavour's EKF with any other)")
     p.add_argument("--seed", default="0", metavar="N",
-                   help="seed of the estimate errors (default 0; each vehicle's noise is "
-                   "derived from it and its instance)")
+                   help="seed of the estimate errors and of the response's realisation bias "
+                   "(default 0; each vehicle's are derived from it and its instance)")
 
 
 def _int(value: str | None, option: str, lo: int, hi: int, fix: str) -> int:
