@@ -74,6 +74,7 @@ class EmulatedVehicle:
                                        keys=derive_seed(seed, instance))
         self._est_dt = 1.0 / ESTIMATE_HZ
         self._next_est_s = self._est_dt
+        self._err6 = (*self.estimator.pos_err_m.tolist(), *self.estimator.vel_err_mps.tolist())
         self.params = ParamTable.for_autopilot(autopilot, self.sysid)
         self.airframe = Airframe(response=response)
         self.autopilot = Autopilot(autopilot, self.params, home_alt_amsl_m=home[2])
@@ -102,19 +103,25 @@ class EmulatedVehicle:
         st = self.airframe.state
         return np.array(st[0:3]), np.array(st[3:6])
 
-    def estimate_enu(self) -> tuple[np.ndarray, np.ndarray]:
-        """The autopilot's estimate (position, velocity) ENU m, m/s from home: truth + error."""
+    def _estimate6(self) -> tuple[float, ...]:
+        """Estimated (x, y, z, vx, vy, vz) ENU from home as floats (hot path: plain floats)."""
         st = self.airframe.state
         if not self.estimate_params.enabled:
-            return np.array(st[0:3]), np.array(st[3:6])
-        est = self.estimator
-        return np.array(st[0:3]) + est.pos_err_m, np.array(st[3:6]) + est.vel_err_mps
+            return tuple(st[0:6])
+        e = self._err6
+        return (st[0] + e[0], st[1] + e[1], st[2] + e[2], st[3] + e[3], st[4] + e[4],
+                st[5] + e[5])
+
+    def estimate_enu(self) -> tuple[np.ndarray, np.ndarray]:
+        """The autopilot's estimate (position, velocity) ENU m, m/s from home: truth + error."""
+        e = self._estimate6()
+        return np.array(e[0:3]), np.array(e[3:6])
 
     def state_ned(self) -> VehicleState:
         """The vehicle's state as the autopilot sees it (its estimate, local NED from home;
         attitude and on-ground contact are the truth)."""
         af = self.airframe
-        (x, y, z), (vx, vy, vz) = self.estimate_enu()
+        x, y, z, vx, vy, vz = self._estimate6()
         att = af.attitude_ned()
         return VehicleState(np.array([y, x, -z]), np.array([vy, vx, -vz]), att[2],
                             af.on_ground, att)
@@ -123,10 +130,7 @@ class EmulatedVehicle:
         """Telemetry snapshot for the endpoint (NED, FRD): position and velocity are the
         estimate."""
         af = self.airframe
-        if self.estimate_params.enabled:
-            (x, y, z), (vx, vy, vz) = (a.tolist() for a in self.estimate_enu())
-        else:
-            x, y, z, vx, vy, vz = af.state[0:6]
+        x, y, z, vx, vy, vz = self._estimate6()
         throttle = int(min(100.0, 50.0 * af.thrust_n / self._weight_n))
         return Kinematics((y, x, -z), (vy, vx, -vz), af.attitude_ned(), af.quaternion_ned(),
                           af.angular_velocity_frd(), throttle)
@@ -138,6 +142,8 @@ class EmulatedVehicle:
         if self.estimate_params.enabled:
             while now_s >= self._next_est_s:
                 self.estimator.advance(self._est_dt)
+                self._err6 = (*self.estimator.pos_err_m.tolist(),
+                              *self.estimator.vel_err_mps.tolist())
                 self._next_est_s += self._est_dt
                 if now_s - self._next_est_s > 1.0:  # clock skipped ahead: resynchronise
                     self._next_est_s = now_s
