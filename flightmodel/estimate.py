@@ -179,13 +179,17 @@ def _normals_block(keys: np.ndarray, counter: int, steps: int, count: int) -> np
     nh = count // 2
     ctr = ((np.arange(steps, dtype=np.uint64)[:, None] + _U64(counter)) * _U64(8)
            + np.arange(nh, dtype=np.uint64)[None, :])  # (steps, nh)
-    h = _splitmix64(keys.reshape(-1, 1, 1) ^ _splitmix64(ctr)[None, :, :])  # (n, steps, nh)
+    h = _splitmix64(keys.reshape(1, -1, 1) ^ _splitmix64(ctr)[:, None, :])  # (steps, n, nh)
     u1 = ((h >> _U64(32)).astype(np.float64) + 0.5) * (1.0 / 4294967296.0)
-    u2 = ((h & _U64(0xFFFFFFFF)).astype(np.float64) + 0.5) * (1.0 / 4294967296.0)
+    # the angle in float32: numpy's float32 cos/sin are vectorised (about 15x faster than
+    # float64 here) and 1e-7 is plenty for noise
+    ang = ((h & _U64(0xFFFFFFFF)).astype(np.float32) + np.float32(0.5)) * np.float32(
+        2.0 * math.pi / 4294967296.0)
     r = np.sqrt(-2.0 * np.log(u1))
-    ang = (2.0 * math.pi) * u2
-    out = np.concatenate([r * np.cos(ang), r * np.sin(ang)], axis=-1)  # (n, steps, count)
-    return np.moveaxis(out, 1, 0).reshape(steps, *keys.shape, count)
+    out = np.empty((*h.shape[:2], count))
+    np.multiply(r, np.cos(ang), out=out[..., :nh])
+    np.multiply(r, np.sin(ang), out=out[..., nh:])
+    return out.reshape(steps, *keys.shape, count)
 
 
 def _normals(keys: np.ndarray, counter: int, count: int) -> np.ndarray:
