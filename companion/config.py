@@ -43,6 +43,7 @@ from pydantic import (
 )
 
 from companion.errors import UserError
+from flightmodel.response import ResponseName
 
 DEFAULT_ORIGIN = {"lat": 47.397742, "lon": 8.545594, "alt": 488.0}  # PX4 SITL home
 DEFAULT_START_ALT_M = 3.0
@@ -101,6 +102,18 @@ class ControllerSection(_Section):
     huber_delta_m3: float = Field(1.0, gt=0.0, le=1000.0)
     repulsion_range_m: float = Field(0.0, ge=0.0, le=1000.0)
     barrier_epsilon_m: float = Field(0.01, ge=0.0, le=1.0)
+    # the flown command (companion/control/command.py); law = "paper" is the exact E12
+    law: Literal["flight", "paper"] = "flight"
+    normalise: bool = True
+    schedule: bool = True
+    min_damping: float = Field(0.3, gt=0.0, lt=1.0, description="damping ratio the schedule keeps")
+    volume_lead_s: float = Field(0.6, ge=0.0, le=5.0)
+    velocity_filter_s: float = Field(0.5, gt=0.0, le=10.0)
+    position_blend_s: float = Field(0.5, gt=0.0, le=30.0)
+    bias_limit_mps2: float = Field(1.0, ge=0.0, le=10.0)
+    anchor: Literal["centroid", "none"] = "centroid"
+    k_anchor: float = Field(0.2, ge=0.0, le=10.0, description="anchor stiffness, 1/s^2")
+    anchor_point: list[float] | None = _vec3()
 
 
 class LimitsSection(_Section):
@@ -127,13 +140,21 @@ class PhasesSection(_Section):
     takeoff_alt_m: float = Field(0.0, ge=0.0, le=10000.0)
     start_tolerance_m: float = Field(0.3, gt=0.0, le=10.0)
     connect_timeout_s: float = Field(30.0, gt=0.0, le=3600.0)
-    healthy_timeout_s: float = Field(30.0, gt=0.0, le=3600.0)
+    # 60 s: a real ArduCopter started with its companion needs ~41 s for its EKF3 position
+    healthy_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
     takeoff_timeout_s: float = Field(30.0, gt=0.0, le=3600.0)
     barrier_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
     hold_s: float = Field(5.0, ge=0.0, le=3600.0)
     converged_distance_tol: float = Field(0.01, gt=0.0, le=0.5)
     converged_volume_tol: float = Field(0.02, gt=0.0, le=0.5)
+    converged_distance_tol_m: float = Field(0.3, ge=0.0, le=100.0)
+    converged_volume_tol_m: float = Field(0.3, ge=0.0, le=100.0)
+    converged_filter_s: float = Field(1.0, ge=0.0, le=60.0)
     land_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
+    land_mode: Literal["formation", "direct"] = "formation"
+    land_descent_speed_mps: float = Field(0.7, gt=0.0, le=2.0)
+    land_handover_alt_m: float = Field(1.0, ge=0.3, le=20.0)
+    land_descent_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
 
 
 class MotionSection(_Section):
@@ -181,9 +202,12 @@ class TransportSection(_Section):
 
 class VehicleSection(_Section):
     autopilot: Literal["px4", "ardupilot"] = "px4"
-    response: Literal["ideal", "realistic"] = "ideal"
+    response: ResponseName = "ideal"
     estimate: Literal["auto", "none", "px4_ekf2", "ardupilot_ekf3"] = "auto"
     seed: int = Field(0, ge=0, le=999999, description="estimate-error seed")
+    # emulator start-up/switch timing: "real" like the real autopilot, "fast" healthy at once,
+    # "auto" = fast for the ideal response, real for any other (sim-bridge fly --timing)
+    timing: Literal["auto", "real", "fast"] = "auto"
 
 
 class AgentConfig(_Section):

@@ -73,6 +73,7 @@ class FlyOptions:
     response: str | None = None  # None: the mission's [vehicle] response
     estimate: str | None = None  # None: the mission's [vehicle] estimate
     seed: int | None = None  # None: the mission's [vehicle] seed
+    timing: str | None = None  # None: the mission's [vehicle] timing (auto|real|fast)
     timeout_s: float | None = None  # None: derived from the mission
     instance_base: int = 0
     zenoh_base_port: int | None = None  # None: the mission's [transport] base_port
@@ -357,6 +358,7 @@ class Launcher:
         self.response = opts.response or mission.vehicle.response
         self.estimate = opts.estimate or mission.vehicle.estimate
         self.seed = mission.vehicle.seed if opts.seed is None else opts.seed
+        self.timing = opts.timing or mission.vehicle.timing
         self.ids = tuple(mission.ids)
         self.t_start = time.time()
 
@@ -426,6 +428,7 @@ class Launcher:
             cmd = [
                 *py, "swarm", "--instance-base", str(b), "--count", str(len(self.ids)),
                 "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
+                "--timing", self.timing,
                 "--homes", ";".join(f"{la:.9f},{lo:.9f},{al:.3f}" for la, lo, al in homes),
                 *self._estimate_args(),
                 "--truth-log", ";".join(str(self.truth_path(a)) for a in self.ids),
@@ -441,6 +444,7 @@ class Launcher:
                 "--home", f"{lat:.9f},{lon:.9f},{alt:.3f}",
                 "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
                 *self._estimate_args(), "--truth-log", str(self.truth_path(agent)),
+                "--timing", self.timing,
             ]  # fmt: skip
             if self.opts.vehicle_tick_hz is not None:
                 cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
@@ -655,6 +659,8 @@ def make_report(
     extra: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], list[Path]]:
     """Build report.json (and the plots) from the logs in ``out_dir``."""
+    from companion.convergence import ConvergenceRule
+
     dt = min(0.02, 1.0 / float(mission.mission.rate_hz))
     run = rpt.load_run(out_dir, geometry, dt_s=dt, origin=mission.mission.origin)
     report = rpt.build_report(
@@ -663,6 +669,7 @@ def make_report(
         autopilot=autopilot,
         distance_tol=mission.phases.converged_distance_tol,
         volume_tol=mission.phases.converged_volume_tol,
+        rule=ConvergenceRule.from_phases(mission.phases),
         exit_codes=exit_codes,
         failure_reason=failure_reason,
         extra=extra,
@@ -768,6 +775,7 @@ def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
             "response": launcher.response,
             "estimate": launcher.estimate,
             "seed": launcher.seed,
+            "timing": launcher.timing,
             "out_dir": str(out_dir),
             "wall_time_s": round(elapsed, 2),
             "timeout_s": opts.timeout_s,

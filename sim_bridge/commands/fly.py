@@ -31,8 +31,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="emulated autopilot flavour (default: the mission's [vehicle] autopilot)",
     )  # fmt: skip
     p.add_argument(
-        "--response", choices=("ideal", "realistic"), default=None,
-        help="emulated vehicle response (default: the mission's [vehicle] response)",
+        "--response", default=None, metavar="NAME",
+        help="emulated vehicle response: ideal, realistic (like the flavour's real autopilot), "
+        "px4_sih or arducopter (default: the mission's [vehicle] response)",
     )  # fmt: skip
     p.add_argument(
         "--estimate", choices=("auto", "none", "px4_ekf2", "ardupilot_ekf3"), default=None,
@@ -43,6 +44,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--seed", type=int, default=None, metavar="N",
         help="seed of the estimate errors, 0..999999 (default: the mission's [vehicle] seed); "
         "each vehicle's noise is derived from it and its instance",
+    )  # fmt: skip
+    p.add_argument(
+        "--timing", choices=("auto", "real", "fast"), default=None,
+        help="emulated start-up/switch timing: real (like the real autopilot: PX4 healthy after "
+        "~4 s, ArduCopter after ~41 s), fast (healthy at once), auto (fast for the ideal "
+        "response, else real); default: the mission's [vehicle] timing",
     )  # fmt: skip
     p.add_argument(
         "--timeout", type=float, default=None, metavar="S",
@@ -84,8 +91,12 @@ def run(args: argparse.Namespace) -> int:
     """Handler: fly, print the summary, return 0 on success, 1 on failure, 130 if interrupted."""
     import sys
 
+    from flightmodel.response import RESPONSES
     from sim_bridge.launcher import FlyOptions, fly, summary_lines
 
+    if args.response is not None and args.response not in RESPONSES:
+        raise UserError(f"--response: {args.response!r} unknown; use one of "
+                        f"{', '.join(RESPONSES)}")
     if not args.mission.is_file():
         raise UserError(f"{args.mission}: file not found; give a mission .toml file")
     opts = FlyOptions(
@@ -95,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
         response=args.response,
         estimate=args.estimate,
         seed=args.seed,
+        timing=args.timing,
         timeout_s=args.timeout,
         instance_base=args.instance_base,
         zenoh_base_port=args.zenoh_base_port,

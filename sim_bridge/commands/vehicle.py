@@ -29,8 +29,17 @@ def add_vehicle_options(p: argparse.ArgumentParser) -> None:
                    help="autopilot flavour seen on the wire (default px4)")
     p.add_argument("--home", default=None, metavar="LAT,LON,ALT",
                    help="home (deg, deg, m AMSL); default PX4 SITL's 47.397742,8.545594,488")
-    p.add_argument("--response", default="ideal", metavar="ideal|realistic",
-                   help="ideal = the paper's linearization; realistic = PX4-like lag/limits")
+    p.add_argument("--response", default="ideal", metavar="NAME",
+                   help="vehicle response: ideal (the paper's linearization, default), realistic "
+                   "(like the flavour's real autopilot), px4_sih or arducopter")
+    p.add_argument("--response-bias", default="auto", metavar="auto|none|N,E,D",
+                   help="realisation bias of the accel setpoints in m/s^2 (NED): auto = the "
+                   "response's seeded per-instance draw (px4_sih: 0.16-0.42 horizontal), none "
+                   "= 0, or explicit components")
+    p.add_argument("--timing", default="auto", metavar="auto|real|fast",
+                   help="start-up and switch timing: real = like the real autopilot (PX4 healthy "
+                   "after ~4 s, ArduCopter after ~41 s, real take-off/landing profiles), fast = "
+                   "healthy at once; auto (default) = fast for --response ideal, else real")
     p.add_argument("--gcs-port", default="14550", metavar="P",
                    help="GCS link target port on 127.0.0.1 (default 14550; 0 = no GCS link)")
     p.add_argument("--tick-hz", default="250", metavar="HZ",
@@ -59,8 +68,14 @@ def vehicle_options(args: argparse.Namespace) -> dict:
 
     if args.autopilot not in ("px4", "ardupilot"):
         raise UserError(f"--autopilot: {args.autopilot!r} unknown; use px4 or ardupilot")
-    if args.response not in ("ideal", "realistic"):
-        raise UserError(f"--response: {args.response!r} unknown; use ideal or realistic")
+    from flightmodel.response import RESPONSES
+
+    if args.response not in RESPONSES:
+        raise UserError(f"--response: {args.response!r} unknown; use one of "
+                        f"{', '.join(RESPONSES)}")
+    bias = parse_response_bias(args.response_bias)
+    if args.timing not in ("auto", "real", "fast"):
+        raise UserError(f"--timing: {args.timing!r} unknown; use auto, real or fast")
     home = DEFAULT_HOME
     if args.home is not None:
         try:
@@ -82,7 +97,27 @@ def vehicle_options(args: argparse.Namespace) -> dict:
                         f"{', '.join(ESTIMATES)}")
     seed = _int(args.seed, "--seed", 0, 999999, "give an integer 0..999999")
     return {"autopilot": args.autopilot, "home": home, "response": args.response,
-            "gcs_port": gcs, "tick_hz": tick, "estimate": args.estimate, "seed": seed}
+            "gcs_port": gcs, "tick_hz": tick, "response_bias": bias,
+            "estimate": args.estimate, "seed": seed,
+            "timing": args.timing}
+
+
+def parse_response_bias(text: str) -> tuple[float, float, float] | None:
+    """``--response-bias``: None for "auto", zeros for "none", else "N,E,D" m/s^2 -> ENU."""
+    import math
+
+    if text == "auto":
+        return None
+    if text == "none":
+        return (0.0, 0.0, 0.0)
+    fix = "give auto, none or N,E,D in m/s^2, e.g. --response-bias=-0.12,-0.25,0.03"
+    try:
+        n, e, d = (float(x) for x in text.split(","))
+    except ValueError:
+        raise UserError(f"--response-bias: {text!r} is not auto, none or N,E,D; {fix}") from None
+    if not all(math.isfinite(x) and abs(x) <= 5.0 for x in (n, e, d)):
+        raise UserError(f"--response-bias: {text!r}: each component must be within +-5; {fix}")
+    return (e, n, -d)
 
 
 def check_ports(instances: list[int], gcs_port: int) -> None:
@@ -137,8 +172,11 @@ def open_vehicles(instances: list[int], opts: dict, homes: list | None = None,
             truth = truth_logs[k] if truth_logs else None
             try:
                 made.append(EmulatedVehicle(i, opts["autopilot"], home, opts["response"],
-                                            opts["gcs_port"], estimate=opts["estimate"],
-                                            seed=opts["seed"], truth_log=truth))
+                                            opts["gcs_port"],
+                                            response_bias_enu=opts.get("response_bias"),
+                                            estimate=opts["estimate"],
+                                            seed=opts["seed"], truth_log=truth,
+                                            timing=opts.get("timing", "fast")))
             except OSError as exc:
                 if truth is not None and exc.filename is not None:
                     raise UserError(f"--truth-log: {truth}: cannot write ({exc.strerror}); "
@@ -184,8 +222,10 @@ def run(args: argparse.Namespace) -> int:
     vehicles = open_vehicles([inst], opts, truth_logs=truth_log_paths(args.truth_log, [inst]))
     gcs = (f"gcs 127.0.0.1:{18570 + inst} -> 127.0.0.1:{opts['gcs_port']}"
            if opts["gcs_port"] else "gcs off")
+    b = vehicles[0].airframe.response_bias_enu_mps2
+    bias = f" (bias NED {b[1]:+.2f},{b[0]:+.2f},{-b[2]:+.2f} m/s^2)" if any(b) else ""
     label = (f"vehicle: instance {inst} sysid {inst + 1} {opts['autopilot']} "
-             f"{opts['response']} estimate {opts['estimate']}: "
+             f"{opts['response']}{bias} estimate {opts['estimate']} timing {vehicles[0].timing}: "
              f"api 127.0.0.1:{14580 + inst} -> 127.0.0.1:{14540 + inst}, "
              f"{gcs}, home {opts['home'][0]:.7f},{opts['home'][1]:.7f},{opts['home'][2]:.1f}")
     sys.stdout.flush()
