@@ -646,7 +646,7 @@ class Agent:
         v_seen = np.where(np.isfinite(self._known_vel), self._known_vel, 0.0)
         v_seen[self.index] = v_obs
         rep, res = view_control_parts(self.spec, fs.gains, q_own[None], q_seen[None],
-                                      v_seen[None], v_seen[None])
+                                      v_seen[None], v_seen[None], rows=(self.index,))
         rep_i, res_i = rep[0, self.index], res[0, self.index]
         if sv.obstacles:  # lost agents' last positions keep repelling
             ids = list(sv.obstacles)

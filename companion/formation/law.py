@@ -431,6 +431,64 @@ def potential(spec: FormationSpec, gains: Gains, q: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------ every agent from its own view
+@dataclass(frozen=True)
+class _ViewTable:
+    ea: np.ndarray  # directed edges a -> b (a feels b): a, b, d, c, coincident sign
+    eb: np.ndarray
+    ed: np.ndarray
+    ec: np.ndarray
+    es: np.ndarray
+    B_e: np.ndarray  # (N, 2E') scatter onto a
+    na: np.ndarray  # directed non-neighbour pairs
+    nb: np.ndarray
+    nR: np.ndarray
+    nc: np.ndarray
+    ns: np.ndarray
+    B_n: np.ndarray
+    tup: np.ndarray  # (K, 4) tuples, one row per (tuple, slot) with the slot's agent in rows
+    slot: np.ndarray  # (K,)
+    alpha: np.ndarray  # (K,)
+    B_v: np.ndarray  # (N, K)
+
+
+_view_cache: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _view_table(spec: FormationSpec, rows: tuple[int, ...] | None) -> _ViewTable:
+    per = _view_cache.get(spec)
+    if per is None:
+        per = {}
+        _view_cache[spec] = per
+    vt = per.get(rows)
+    if vt is None:
+        t = _batch_table(spec)
+        n = spec.n
+        keep = np.ones(n, bool) if rows is None else np.isin(np.arange(n), rows)
+
+        def directed(i, j, *cols):
+            a = np.concatenate([i, j])
+            b = np.concatenate([j, i])
+            sg = np.concatenate([np.ones(len(i)), -np.ones(len(i))])
+            m = keep[a] if len(a) else np.zeros(0, bool)
+            return (a[m], b[m], *(np.concatenate([c, c])[m] for c in cols), sg[m])
+
+        ea, eb, ed, ec, es = directed(t.ei, t.ej, t.ed, t.ec)
+        na, nb, nR, nc, ns = directed(t.ni, t.nj, t.nR, t.nc)
+        L = len(t.tup)
+        tup = np.repeat(t.tup, 4, axis=0).reshape(-1, 4) if L else np.zeros((0, 4), int)
+        slot = np.tile(np.arange(4), L)
+        alpha = np.repeat(t.alpha, 4)
+        me = tup[np.arange(len(tup)), slot] if L else np.zeros(0, int)
+        m = keep[me] if L else np.zeros(0, bool)
+        vt = _ViewTable(
+            ea=ea, eb=eb, ed=ed, ec=ec, es=es, B_e=_onehot(n, ea),
+            na=na, nb=nb, nR=nR, nc=nc, ns=ns, B_n=_onehot(n, na),
+            tup=tup[m], slot=slot[m], alpha=alpha[m], B_v=_onehot(n, me[m]),
+        )
+        per[rows] = vt
+    return vt
+
+
 def view_control_parts(
     spec: FormationSpec,
     gains: Gains,
@@ -438,6 +496,7 @@ def view_control_parts(
     q_seen: np.ndarray,
     v_own: np.ndarray | None = None,
     v_seen: np.ndarray | None = None,
+    rows: tuple[int, ...] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(repulsive, restoring) of every agent from ITS OWN view, each (..., N, 3) ENU m/s^2.
 
@@ -448,61 +507,56 @@ def view_control_parts(
     repulsive = edge repulsion + non-neighbour repulsion, restoring = edge attraction +
     volume. ``q_own``, ``q_seen``: (..., N, 3) m; leading axes broadcast (runs). A NaN row of
     ``q_seen`` is an agent not seen: its pair and tuple terms are dropped (as
-    :func:`agent_control` drops them).
+    :func:`agent_control` drops them). ``rows``: compute only these agents' rows (the others
+    are zero): one companion computes its own row.
     ``v_own``, ``v_seen`` (m/s, same layout) are used only with ``gains.volume_lead_s`` > 0:
     each volume error is then taken at alpha + lead * d(alpha)/dt, with d(alpha)/dt from the
     velocities as the agent sees them (a lead on the volume term, ours, not the paper's).
     """
-    t = _batch_table(spec)
+    vt = _view_table(spec, None if rows is None else tuple(sorted(int(r) for r in rows)))
     qo = np.asarray(q_own, float)
     qs = np.asarray(q_seen, float)
     eps = gains.barrier_epsilon_m
     shape = np.broadcast_shapes(qo.shape, qs.shape)
-    n = shape[-2]
     rep = np.zeros(shape)
     res = np.zeros(shape)
-
-    def directed(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        x = qs[..., b, :] - qo[..., a, :]  # what agent a sees of b
-        return x, np.sqrt(np.einsum("...k,...k->...", x, x))
-
-    if len(t.ei):
-        for a, b, sgn in ((t.ei, t.ej, 1.0), (t.ej, t.ei, -1.0)):
-            x, r = directed(a, b)
-            mag = gains.k_a * edge_force_magnitude(r, t.ed, t.ec, eps)
-            F = mag[..., None] * _units(x, r, np.full(r.shape, sgn))
-            neg = (mag < 0)[..., None]
-            F = np.where(np.isfinite(F), F, 0.0)  # unknown (NaN) agents: terms dropped
-            rep += _scatter(_onehot(n, a), np.where(neg, F, 0.0))
-            res += _scatter(_onehot(n, a), np.where(neg, 0.0, F))
-    if len(t.ni) and gains.k_r != 0.0:
-        for a, b, sgn in ((t.ni, t.nj, 1.0), (t.nj, t.ni, -1.0)):
-            x, r = directed(a, b)
-            mag = gains.k_r * repulsion_force_magnitude(r, t.nR, t.nc, eps)
-            F = mag[..., None] * _units(x, r, np.full(r.shape, sgn))
-            rep += _scatter(_onehot(n, a), np.where(np.isfinite(F), F, 0.0))
+    if len(vt.ea):
+        x = qs[..., vt.eb, :] - qo[..., vt.ea, :]  # what agent a sees of b
+        r = np.sqrt(np.einsum("...k,...k->...", x, x))
+        mag = gains.k_a * edge_force_magnitude(r, vt.ed, vt.ec, eps)
+        F = mag[..., None] * _units(x, r, np.broadcast_to(vt.es, r.shape))
+        F = np.where(np.isfinite(F), F, 0.0)  # unknown (NaN) agents: terms dropped
+        neg = (mag < 0)[..., None]
+        rep += _scatter(vt.B_e, np.where(neg, F, 0.0))
+        res += _scatter(vt.B_e, np.where(neg, 0.0, F))
+    if len(vt.na) and gains.k_r != 0.0:
+        x = qs[..., vt.nb, :] - qo[..., vt.na, :]
+        r = np.sqrt(np.einsum("...k,...k->...", x, x))
+        mag = gains.k_r * repulsion_force_magnitude(r, vt.nR, vt.nc, eps)
+        F = mag[..., None] * _units(x, r, np.broadcast_to(vt.ns, r.shape))
+        rep += _scatter(vt.B_n, np.where(np.isfinite(F), F, 0.0))
     lead = float(gains.volume_lead_s)
     if lead > 0.0 and (v_own is None or v_seen is None):
         raise ValueError("view_control_parts: volume_lead_s > 0 needs v_own and v_seen")
-    if len(t.tup) and gains.k_v != 0.0:
-        for slot in range(4):
-            me = t.tup[:, slot]
-            X = [qs[..., t.tup[:, v], :] - qo[..., me, :] for v in range(4)]
-            X[slot] = np.zeros_like(X[slot])
-            grads = volume_gradients(*X)
-            g = grads[slot]
-            a_now = np.einsum("...k,...k->...", X[1] - X[0], cross(X[2] - X[0], X[3] - X[0]))
-            err = a_now / 6.0 - t.alpha
-            if lead > 0.0:
-                vo = np.asarray(v_own, float)
-                vs = np.asarray(v_seen, float)
-                V = [vs[..., t.tup[:, v], :] for v in range(4)]
-                V[slot] = vo[..., me, :]
-                rate = sum(np.einsum("...k,...k->...", grads[v], V[v]) for v in range(4))
-                err = err + lead * np.nan_to_num(rate)
-            w = -gains.k_v * volume_slope(err, gains)
-            G = w[..., None] * g
-            res += _scatter(_onehot(n, me), np.where(np.isfinite(G), G, 0.0))
+    if len(vt.tup) and gains.k_v != 0.0:
+        k = np.arange(len(vt.tup))
+        me = vt.tup[k, vt.slot]
+        X = [qs[..., vt.tup[:, v], :] - qo[..., me, :] for v in range(4)]
+        own = [(vt.slot == v)[:, None] for v in range(4)]
+        X = [np.where(own[v], 0.0, X[v]) for v in range(4)]
+        grads = volume_gradients(*X)
+        g = sum(np.where(own[v], grads[v], 0.0) for v in range(4))
+        a_now = np.einsum("...k,...k->...", X[1] - X[0], cross(X[2] - X[0], X[3] - X[0]))
+        err = a_now / 6.0 - vt.alpha
+        if lead > 0.0:
+            vo = np.asarray(v_own, float)
+            vs = np.asarray(v_seen, float)
+            V = [np.where(own[v], vo[..., me, :], vs[..., vt.tup[:, v], :]) for v in range(4)]
+            rate = sum(np.einsum("...k,...k->...", grads[v], V[v]) for v in range(4))
+            err = err + lead * np.nan_to_num(rate)
+        w = -gains.k_v * volume_slope(err, gains)
+        G = w[..., None] * g
+        res += _scatter(vt.B_v, np.where(np.isfinite(G), G, 0.0))
     return rep, res
 
 
