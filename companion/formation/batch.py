@@ -20,6 +20,7 @@ there until the end; the convergence time is the first sample time after which t
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
@@ -33,6 +34,8 @@ from .spec import FormationSpec, Gains
 from .volume import cross
 
 Saturation = Literal["priority", "clip", "safety"]
+Integrator = Literal["adaptive", "rk4"]
+INTEGRATORS: tuple[str, ...] = ("adaptive", "rk4")
 
 
 @dataclass(frozen=True)
@@ -71,6 +74,9 @@ class BatchResult:
     trajectory: Trajectory | None
     barrier_epsilon_used_m: float = 0.0  # the barrier epsilon actually simulated
     diverged: np.ndarray | None = None  # bool: the state became non-finite (should not happen)
+    integrator: str = "rk4"  # "adaptive" (Dormand-Prince 5(4), step per run) or "rk4" (fixed)
+    accepted_steps: np.ndarray | None = None  # int per run: integration steps taken
+    rejected_steps: np.ndarray | None = None  # int per run: steps redone smaller (adaptive)
 
     @property
     def runs(self) -> int:
@@ -136,12 +142,13 @@ def _scatter_sum(table: tuple[list[np.ndarray], list[np.ndarray]], F: np.ndarray
     return out
 
 
-def _fast_parts(
+def _fast_parts_cm(
     spec: FormationSpec, gains: Gains
 ) -> Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
-    """:func:`companion.formation.law.all_control_parts` for (M, N, 3) states, computed in a
-    coordinate-major (3, N, M) layout (contiguous per-run vectors, no stacked small matmuls);
-    the same floating-point operations in the same order, so the same numbers."""
+    """:func:`companion.formation.law.all_control_parts` in the coordinate-major layout:
+    ``parts(Q, P)`` with Q, P (3, N, M) (coordinate, agent, run) returns (repulsive, other),
+    each (3, N, M) m/s^2; contiguous per-run vectors, no stacked small matmuls, and the same
+    floating-point operations in the same order as the law, so the same numbers."""
     from .law import _TINY, SEPARATION_AXIS
 
     t = _batch_table(spec)
@@ -180,10 +187,9 @@ def _fast_parts(
         U *= mag
         return U
 
-    def parts(q: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        Q = np.ascontiguousarray(np.asarray(q, float).transpose(2, 1, 0))  # (3, N, M)
+    def parts(Q: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         rep = np.zeros(Q.shape)
-        oth = np.ascontiguousarray((-kd * np.asarray(p, float)).transpose(2, 1, 0))
+        oth = -kd * P
         if use_e:
             X = Q[:, t.ej] - Q[:, t.ei]
             r = np.sqrt(dot(X, X))
@@ -211,6 +217,22 @@ def _fast_parts(
             w = -kv * volume_slope(a_now - alpha, gains)
             G = np.tile(w, (4, 1)) * (C / 6.0)
             oth += _scatter_sum(rows_v, G)
+        return rep, oth
+
+    return parts
+
+
+def _fast_parts(
+    spec: FormationSpec, gains: Gains
+) -> Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """:func:`companion.formation.law.all_control_parts` for (M, N, 3) states, computed in a
+    coordinate-major (3, N, M) layout by :func:`_fast_parts_cm`; the same numbers."""
+    core = _fast_parts_cm(spec, gains)
+
+    def parts(q: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        Q = np.ascontiguousarray(np.asarray(q, float).transpose(2, 1, 0))  # (3, N, M)
+        P = np.ascontiguousarray(np.asarray(p, float).transpose(2, 1, 0))
+        rep, oth = core(Q, P)
         # back to contiguous (M, N, 3): the callers' einsum sums depend on the memory layout
         return np.ascontiguousarray(rep.transpose(2, 1, 0)), np.ascontiguousarray(
             oth.transpose(2, 1, 0)
@@ -235,6 +257,9 @@ def simulate(
     max_refine: int = 16,
     progress: Callable[[int, int], None] | None = None,
     safety: SafetyParams = DEFAULT_SAFETY,
+    integrator: Integrator = "adaptive",
+    rtol: float = 1e-7,
+    atol: float = 1e-8,
 ) -> BatchResult:
     """Simulate R runs of the closed loop q' = p, p' = u(q, p) at once (ENU m, s).
 
@@ -260,6 +285,8 @@ def simulate(
     p = np.zeros_like(q) if p0_mps is None else np.broadcast_to(p0_mps, q.shape).astype(float)
     if saturation not in ("priority", "clip", "safety"):
         raise ValueError(f"saturation {saturation!r}: use 'priority', 'clip' or 'safety'")
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"integrator {integrator!r}: use one of {INTEGRATORS}")
     if saturation == "safety" and max_accel_mps2 is None:
         raise ValueError("saturation 'safety' needs max_accel_mps2 (a_brake is a fraction of it)")
     c_matrix = spec.collision_distance_m
@@ -384,20 +411,42 @@ def simulate(
         rec["v"].append(_volumes(spec, qq[k]))
         rec["m"].append(float(mm[k]))
 
-    if record_run is not None:
-        record(0, q, p, r0, m_now)
-    report_every = max(1, steps // 100)
-    for step in range(1, steps + 1):
-        q, p, (smin, m_now) = guarded_step(q, p, m_now)
-        np.minimum(min_margin, smin, out=min_margin)
-        rr, _ = margins(q)
-        dist_ok, vol_ok, _ = check(q, rr)
-        good = dist_ok & vol_ok
-        ok_since = np.where(good, np.where(np.isnan(ok_since), step * dt_s, ok_since), np.nan)
-        if record_run is not None and (step % record_every == 0 or step == steps):
-            record(step, q, p, rr, m_now)
-        if progress is not None and (step % report_every == 0 or step == steps):
-            progress(step, steps)
+    n_acc = n_rej = None
+    if integrator == "adaptive":
+
+        def accel_cm(Q: np.ndarray, P: np.ndarray) -> np.ndarray:
+            if max_accel_mps2 is None:
+                rep, oth = parts_cm(Q, P)
+                rep += oth
+                return rep
+            u = accel(Q.transpose(2, 1, 0), P.transpose(2, 1, 0))
+            return np.ascontiguousarray(u.transpose(2, 1, 0))
+
+        parts_cm = _fast_parts_cm(spec, gains)
+        ad = _run_adaptive(
+            q, p, accel_cm, pi, pj, pc, e_pair, spec.volumes.reshape(-1, 4), d, a_star,
+            distance_tol, volume_tol, steps, dt_s, max_refine, floor, stiff, rtol, atol,
+            record_run, record_every, progress,
+        )
+        q, p, min_margin, ok_since = ad.q, ad.p, ad.min_margin, ad.ok_since
+        refined, rec = int(ad.short.sum()), ad.record
+        n_acc, n_rej = ad.accepted, ad.rejected
+    else:
+        if record_run is not None:
+            record(0, q, p, r0, m_now)
+        report_every = max(1, steps // 100)
+        for step in range(1, steps + 1):
+            q, p, (smin, m_now) = guarded_step(q, p, m_now)
+            np.minimum(min_margin, smin, out=min_margin)
+            rr, _ = margins(q)
+            dist_ok, vol_ok, _ = check(q, rr)
+            good = dist_ok & vol_ok
+            ok_since = np.where(good, np.where(np.isnan(ok_since), step * dt_s, ok_since), np.nan)
+            if record_run is not None and (step % record_every == 0 or step == steps):
+                record(step, q, p, rr, m_now)
+            if progress is not None and (step % report_every == 0 or step == steps):
+                progress(step, steps)
+        n_acc = np.full(R, steps)
 
     rr, _ = margins(q)
     dist_ok, vol_ok, al = check(q, rr)
@@ -435,6 +484,9 @@ def simulate(
         trajectory=traj,
         barrier_epsilon_used_m=eps_used,
         diverged=~np.isfinite(q).all(axis=(1, 2)),
+        integrator=integrator,
+        accepted_steps=n_acc,
+        rejected_steps=n_rej,
     )
 
 
@@ -504,3 +556,348 @@ def mirror_start(
     y = x - 2.0 * ((x - cen) @ nrm)[:, None] * nrm
     rng = np.random.default_rng(seed)
     return y[None] + rng.normal(0.0, perturbation_m, (runs, spec.n, 3))
+
+
+# ------------------------------------------------------------ adaptive integrator
+# Dormand-Prince 5(4) (J. R. Dormand, P. J. Prince, J. Comput. Appl. Math. 6, 1980): the
+# published tableau; stage 7 is evaluated at the 5th-order solution (first same as last).
+_DP_A: tuple[tuple[float, ...], ...] = (
+    (),
+    (1 / 5,),
+    (3 / 40, 9 / 40),
+    (44 / 45, -56 / 15, 32 / 9),
+    (19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729),
+    (9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656),
+    (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84),
+)
+#: 5th-order weights minus the embedded 4th-order ones (the local error estimate / h).
+_DP_E: tuple[float, ...] = (
+    71 / 57600, 0.0, -71 / 16695, 71 / 1920, -17253 / 339200, 22 / 525, -1 / 40,
+)
+
+
+def _hermite5(theta: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Quintic Hermite basis on [0, 1] for (q0, h p0, h^2 a0, q1, h p1, h^2 a1)."""
+    t = theta
+    t2 = t * t
+    t3 = t2 * t
+    t4 = t3 * t
+    t5 = t4 * t
+    return (
+        1.0 - 10.0 * t3 + 15.0 * t4 - 6.0 * t5,
+        t - 6.0 * t3 + 8.0 * t4 - 3.0 * t5,
+        0.5 * (t2 - 3.0 * t3 + 3.0 * t4 - t5),
+        10.0 * t3 - 15.0 * t4 + 6.0 * t5,
+        -4.0 * t3 + 7.0 * t4 - 3.0 * t5,
+        0.5 * (t3 - 2.0 * t4 + t5),
+    )
+
+
+def _hermite5_dot(theta: np.ndarray) -> tuple[np.ndarray, ...]:
+    """d/dtheta of :func:`_hermite5`."""
+    t = theta
+    t2 = t * t
+    t3 = t2 * t
+    t4 = t3 * t
+    return (
+        -30.0 * t2 + 60.0 * t3 - 30.0 * t4,
+        1.0 - 18.0 * t2 + 32.0 * t3 - 15.0 * t4,
+        0.5 * (2.0 * t - 9.0 * t2 + 12.0 * t3 - 5.0 * t4),
+        30.0 * t2 - 60.0 * t3 + 30.0 * t4,
+        -12.0 * t2 + 28.0 * t3 - 15.0 * t4,
+        0.5 * (3.0 * t2 - 8.0 * t3 + 5.0 * t4),
+    )
+
+
+@dataclass
+class _Adaptive:
+    """Outcome of :func:`_run_adaptive` (per run, original order)."""
+
+    q: np.ndarray  # (R, N, 3)
+    p: np.ndarray
+    min_margin: np.ndarray  # (R,)
+    ok_since: np.ndarray  # (R,) s: first grid time after the last bad grid sample
+    accepted: np.ndarray  # (R,) int
+    rejected: np.ndarray  # (R,) int
+    short: np.ndarray  # (R,) int: accepted steps shorter than dt (not the last one)
+    record: dict[str, list]
+
+
+def _run_adaptive(
+    q0: np.ndarray,
+    p0: np.ndarray,
+    accel_cm: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    pi: np.ndarray,
+    pj: np.ndarray,
+    pc: np.ndarray,
+    e_pair: np.ndarray,
+    tup: np.ndarray,
+    d: np.ndarray,
+    a_star: np.ndarray,
+    distance_tol: float,
+    volume_tol: float,
+    steps: int,
+    dt_s: float,
+    max_refine: int,
+    floor: float,
+    stiff: float,
+    rtol: float,
+    atol: float,
+    record_run: int | None,
+    record_every: int,
+    progress: Callable[[int, int], None] | None,
+) -> _Adaptive:
+    """Dormand-Prince 5(4) with a step size per run and barrier step guarding (see
+    :func:`simulate`); every figure is sampled on the grid k * dt_s by quintic Hermite
+    interpolation (q, p, u at both step ends), as the fixed-step integrator samples it."""
+    R, N, _ = q0.shape
+    T = steps * dt_s
+    h_min = dt_s / 2.0**max_refine
+    npair = len(pi)
+    pcol = pc[:, None]
+    d_col = np.asarray(d, float)[:, None]
+    a_col = np.asarray(a_star, float)[:, None]
+    sd = distance_tol * np.abs(d_col)
+    sv = volume_tol * np.abs(a_col)
+    tv = [tup[:, v] for v in range(4)] if len(tup) else []
+
+    def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return (a[0] * b[0] + a[2] * b[2]) + a[1] * b[1]
+
+    def pair_r(Q: np.ndarray) -> np.ndarray:
+        X = Q[:, pj] - Q[:, pi]
+        return np.sqrt(dot(X, X))  # (P, K)
+
+    def margin(Q: np.ndarray) -> np.ndarray:
+        if not npair:
+            return np.full(Q.shape[-1], np.inf)
+        return (pair_r(Q) - pcol).min(axis=0)
+
+    def ratio(err: np.ndarray, scale: np.ndarray) -> np.ndarray:
+        out = np.where(err > 0, np.inf, 0.0)
+        np.divide(err, scale, out=out, where=np.broadcast_to(scale > 0, err.shape))
+        return out
+
+    def badness(Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(good, b) per column: the convergence test of the fixed-step integrator, and the
+        largest error as a fraction of its tolerance."""
+        K = Q.shape[-1]
+        good = np.ones(K, bool)
+        b = np.zeros(K)
+        if len(d):
+            err = np.abs(pair_r(Q)[e_pair] - d_col)
+            good &= np.all(err <= sd, axis=0)
+            b = np.maximum(b, ratio(err, sd).max(axis=0))
+        if len(tv):
+            qa, qb, qc, qm = (Q[:, v] for v in tv)
+            u, w = qc - qa, qm - qa
+            x = qb - qa
+            al = (x[0] * (u[1] * w[2] - u[2] * w[1]) + x[1] * (u[2] * w[0] - u[0] * w[2])
+                  + x[2] * (u[0] * w[1] - u[1] * w[0])) / 6.0
+            err = np.abs(al - a_col)
+            good &= np.all(err <= sv, axis=0)
+            b = np.maximum(b, ratio(err, sv).max(axis=0))
+        return good, b
+
+    def interp(c: tuple[np.ndarray, ...], th: np.ndarray, cols: np.ndarray,
+               basis: Callable[[np.ndarray], tuple[np.ndarray, ...]] = _hermite5) -> np.ndarray:
+        """Hermite combination of the six (3, N, M) coefficients at columns ``cols``."""
+        w = basis(th)
+        out = w[0] * c[0][..., cols]
+        for wk, ck in zip(w[1:], c[1:], strict=True):
+            out += wk * ck[..., cols]
+        return out
+
+    # working arrays (coordinate-major, active runs only), outputs in run order
+    Q = np.ascontiguousarray(q0.transpose(2, 1, 0))
+    P = np.ascontiguousarray(p0.transpose(2, 1, 0))
+    A = accel_cm(Q, P)
+    ids = np.arange(R)
+    t = np.zeros(R)
+    h = np.full(R, dt_s)
+    m0 = margin(Q)
+    mins = m0.copy()
+    good0, b_last = badness(Q)
+    last_bad = np.where(good0, -1, 0)
+    n_acc = np.zeros(R, int)
+    n_rej = np.zeros(R, int)
+    n_short = np.zeros(R, int)
+    out_q = np.empty((R, N, 3))
+    out_p = np.empty((R, N, 3))
+    out = {k: np.empty(R) for k in ("mins",)}
+    out_last_bad = np.empty(R, int)
+    out_acc = np.empty(R, int)
+    out_rej = np.empty(R, int)
+    out_short = np.empty(R, int)
+    rec: dict[str, list] = {k: [] for k in ("t", "q", "p", "u", "d", "v", "m")}
+
+    def record(Qs: np.ndarray, Ps: np.ndarray, ts: np.ndarray) -> None:
+        """Append samples (3, N, K) of the recorded run at times ts (K,)."""
+        U = accel_cm(Qs, Ps)
+        r = pair_r(Qs) if npair else np.zeros((0, len(ts)))
+        for k in range(len(ts)):
+            qk = Qs[..., k].T.copy()
+            rec["t"].append(float(ts[k]))
+            rec["q"].append(qk)
+            rec["p"].append(Ps[..., k].T.copy())
+            rec["u"].append(U[..., k].T.copy())
+            rec["d"].append(r[e_pair, k].copy())
+            rec["v"].append(_volumes_of(tup, qk))
+            rec["m"].append(float((r[:, k] - pc).min()) if npair else math.inf)
+
+    if record_run is not None:
+        record(Q[..., record_run : record_run + 1], P[..., record_run : record_run + 1],
+               np.zeros(1))
+    next_report = 1
+    b_lo, b_hi = 0.5, 0.5  # "deep inside the tolerance" at both grid samples of a step
+    while len(ids):
+        # step size: controller proposal, barrier guard, end of the run
+        hh = h.copy()
+        if npair:
+            V = P[:, pj] - P[:, pi]
+            vmax = np.sqrt(dot(V, V)).max(axis=0)
+            mm = np.maximum(m0, floor)
+            with np.errstate(divide="ignore"):
+                cap = mm / (5.0 * np.maximum(vmax, stiff))
+                kin = mm / (5.0 * vmax)
+            # below dt: the fixed-step guard (closing speed and barrier stiffness); above it
+            # only the closing speed bounds the step (no step jumps across r = c)
+            cap = np.where(cap >= dt_s, np.maximum(kin, dt_s), cap)
+            np.minimum(hh, np.maximum(np.nan_to_num(cap, nan=h_min), h_min), out=hh)
+        np.minimum(hh, T - t, out=hh)
+        # Dormand-Prince stages
+        KP, KA = [P], [A]
+        for row in _DP_A[1:]:
+            sq = row[0] * KP[0]
+            sp = row[0] * KA[0]
+            for j in range(1, len(row)):
+                if row[j] != 0.0:
+                    sq += row[j] * KP[j]
+                    sp += row[j] * KA[j]
+            Qi = Q + hh * sq
+            Pi = P + hh * sp
+            KP.append(Pi)
+            KA.append(accel_cm(Qi, Pi))
+        Q1, P1, A1 = Qi, Pi, KA[-1]
+        eq = _DP_E[0] * KP[0]
+        ep = _DP_E[0] * KA[0]
+        for j in range(2, 7):
+            eq += _DP_E[j] * KP[j]
+            ep += _DP_E[j] * KA[j]
+        sc_q = atol + rtol * np.maximum(np.abs(Q), np.abs(Q1))
+        sc_p = atol + rtol * np.maximum(np.abs(P), np.abs(P1))
+        with np.errstate(invalid="ignore", over="ignore"):
+            err = np.maximum((np.abs(eq) / sc_q).max(axis=(0, 1)),
+                             (np.abs(ep) / sc_p).max(axis=(0, 1))) * hh
+            m1 = margin(Q1)
+            halved = (np.maximum(m1, floor) < 0.5 * np.maximum(m0, floor)) & np.isfinite(m0)
+            ok = (err <= 1.0) & ~halved
+            forced = hh <= h_min * (1.0 + 1e-9)
+            acc = ok | forced
+            fac = np.clip(0.9 * np.where(err > 0, err, 1e-10) ** -0.2, 0.2, 5.0)
+        fac = np.nan_to_num(fac, nan=0.2)
+        h = np.where(acc, hh * fac, np.maximum(hh * np.minimum(fac, np.where(halved, 0.5, 0.9)),
+                                               h_min))
+        n_rej += ~acc
+        a = np.flatnonzero(acc)
+        if len(a):
+            ta = t[a]
+            ha = hh[a]
+            t1 = np.where(ha >= T - ta, T, ta + ha)
+            n_acc[a] += 1
+            n_short[a] += (ha < dt_s * (1.0 - 1e-9)) & (t1 < T)
+            coef = (Q, hh * P, hh * hh * A, Q1, hh * P1, hh * hh * A1)
+            # grid samples k * dt in (t0, t1]
+            k_first = np.floor(ta / dt_s + 1e-9).astype(int) + 1
+            k_last = np.minimum(np.floor(t1 / dt_s + 1e-9).astype(int), steps)
+            g = np.flatnonzero(k_last >= k_first)
+            if len(g):
+                cols = a[g]
+                th = np.clip((k_last[g] * dt_s - ta[g]) / ha[g], 0.0, 1.0)
+                gd, bl = badness(interp(coef, th, cols))
+                kl = k_last[g]
+                last_bad[cols] = np.where(gd, last_bad[cols], kl)
+                b_prev = b_last[cols]
+                b_last[cols] = bl
+                # the last sample is good: was an earlier sample of this step bad?
+                deep = (b_prev <= b_lo) & (bl <= b_hi)
+                need = np.flatnonzero(gd & ~deep & (kl > k_first[g]))
+                if len(need):
+                    cnt = kl[need] - k_first[g][need]
+                    rep_i = np.repeat(need, cnt)
+                    off = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+                    kk = k_first[g][rep_i] + off
+                    thk = (kk * dt_s - ta[g][rep_i]) / ha[g][rep_i]
+                    gk, _ = badness(interp(coef, thk, cols[rep_i]))
+                    bad_k = np.where(gk, -1, kk)
+                    np.maximum.at(last_bad, cols[rep_i], bad_k)
+            # minimum margin: step ends, and grid samples where some pair has its minimum
+            mins[a] = np.minimum(mins[a], m1[a])
+            if npair and len(g):
+                X0 = Q[:, pj][..., cols] - Q[:, pi][..., cols]
+                V0 = P[:, pj][..., cols] - P[:, pi][..., cols]
+                X1 = Q1[:, pj][..., cols] - Q1[:, pi][..., cols]
+                V1 = P1[:, pj][..., cols] - P1[:, pi][..., cols]
+                turn = ((dot(X0, V0) <= 0) & (dot(X1, V1) > 0)).any(axis=0)
+                need = np.flatnonzero(turn)
+                if len(need):
+                    cnt = k_last[g][need] - k_first[g][need] + 1
+                    rep_i = np.repeat(need, cnt)
+                    off = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+                    kk = k_first[g][rep_i] + off
+                    thk = (kk * dt_s - ta[g][rep_i]) / ha[g][rep_i]
+                    mk = margin(interp(coef, thk, cols[rep_i]))
+                    np.minimum.at(mins, cols[rep_i], mk)
+            if record_run is not None:
+                hit = np.flatnonzero(ids[a] == record_run)
+                if len(hit):
+                    j = int(hit[0])
+                    kk = np.arange(k_first[j], k_last[j] + 1)
+                    kk = kk[(kk % record_every == 0) | (kk == steps)]
+                    if len(kk):
+                        col = np.full(len(kk), a[j])
+                        thk = np.clip((kk * dt_s - ta[j]) / ha[j], 0.0, 1.0)
+                        Qs = interp(coef, thk, col)
+                        Ps = interp(coef, thk, col, _hermite5_dot) / ha[j]
+                        record(Qs, Ps, kk * dt_s)
+            # advance the accepted runs
+            Q[..., a] = Q1[..., a]
+            P[..., a] = P1[..., a]
+            A[..., a] = A1[..., a]
+            m0[a] = m1[a]
+            t[a] = t1
+        finite = np.isfinite(Q).all(axis=(0, 1))
+        done = (t >= T) | ~finite
+        if progress is not None:
+            frac = int(100 * (t.min() / T if len(t) else 1.0))
+            if frac >= next_report:
+                progress(min(steps, int(round(frac * steps / 100))), steps)
+                next_report = frac + 1
+        if done.any():
+            f = np.flatnonzero(done)
+            o = ids[f]
+            out_q[o] = Q[..., f].transpose(2, 1, 0)
+            out_p[o] = P[..., f].transpose(2, 1, 0)
+            out["mins"][o] = mins[f]
+            out_last_bad[o] = np.where(finite[f], last_bad[f], steps)
+            out_acc[o], out_rej[o], out_short[o] = n_acc[f], n_rej[f], n_short[f]
+            k = np.flatnonzero(~done)
+            Q, P, A = (np.ascontiguousarray(x[..., k]) for x in (Q, P, A))
+            ids, t, h, m0, mins, b_last, last_bad = (
+                x[k] for x in (ids, t, h, m0, mins, b_last, last_bad))
+            n_acc, n_rej, n_short = n_acc[k], n_rej[k], n_short[k]
+    if progress is not None and next_report <= 100:
+        progress(steps, steps)
+    return _Adaptive(
+        q=out_q, p=out_p, min_margin=out["mins"],
+        ok_since=np.where(out_last_bad >= 0, (out_last_bad + 1) * dt_s, 0.0),
+        accepted=out_acc, rejected=out_rej, short=out_short, record=rec,
+    )
+
+
+def _volumes_of(tup: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Signed volumes (L,) m^3 of the tuples ``tup`` (L, 4) for positions q (N, 3)."""
+    if len(tup) == 0:
+        return np.zeros(0)
+    qa, qb, qc, qm = (q[tup[:, v]] for v in range(4))
+    return np.einsum("...k,...k->...", qb - qa, cross(qc - qa, qm - qa)) / 6.0
