@@ -258,8 +258,8 @@ def simulate(
     progress: Callable[[int, int], None] | None = None,
     safety: SafetyParams = DEFAULT_SAFETY,
     integrator: Integrator = "adaptive",
-    rtol: float = 1e-7,
-    atol: float = 1e-8,
+    rtol: float = 1e-6,
+    atol: float = 1e-7,
 ) -> BatchResult:
     """Simulate R runs of the closed loop q' = p, p' = u(q, p) at once (ENU m, s).
 
@@ -357,23 +357,24 @@ def simulate(
             mn[idx] = mb[1]
         return qn, pn, (step_min, mn)
 
-    def substeps(qq, pp, m0):
+    def substeps(qq, pp, m0, base=dt_s):
         """Substeps per run (a power of two) so that h * closing speed <= margin / 5 and
         h * omega <= 0.2 with omega = sqrt(2 k) / margin (local barrier stiffness)."""
         if not len(pi):
             return np.ones(len(qq), int)
         v = pp[..., pj, :] - pp[..., pi, :]
         vmax = np.sqrt(np.einsum("...k,...k->...", v, v)).max(axis=-1)
-        n_sub = dt_s * 5.0 * np.maximum(vmax, stiff) / np.maximum(m0, floor)
+        n_sub = base * 5.0 * np.maximum(vmax, stiff) / np.maximum(m0, floor)
         n_sub = np.nan_to_num(n_sub, nan=2.0**max_refine, posinf=2.0**max_refine)
         lv = np.clip(np.ceil(np.log2(np.maximum(n_sub, 1.0))), 0, max_refine)
         return (2 ** lv.astype(int)).astype(int)
 
-    def guarded_step(qq, pp, m0):
-        """Advance every run by dt_s; refined runs take their substeps in lock-step rounds."""
+    def guarded_step(qq, pp, m0, base=dt_s):
+        """Advance every run by ``base`` (dt_s, or an array per run); refined runs take their
+        substeps in lock-step rounds."""
         nonlocal refined
-        n = substeps(qq, pp, m0)
-        h = dt_s / n
+        n = substeps(qq, pp, m0, base)
+        h = base / n
         if (n == 1).all():
             return advance(qq, pp, m0, h, 0)
         refined += int((n > 1).sum())
@@ -416,20 +417,18 @@ def simulate(
 
         def accel_cm(Q: np.ndarray, P: np.ndarray) -> np.ndarray:
             if max_accel_mps2 is None:
-                rep, oth = parts_cm(Q, P)
-                rep += oth
-                return rep
+                return lean(Q, P)
             u = accel(Q.transpose(2, 1, 0), P.transpose(2, 1, 0))
             return np.ascontiguousarray(u.transpose(2, 1, 0))
 
-        parts_cm = _fast_parts_cm(spec, gains)
+        lean = _lean_accel_cm(spec, gains)
         ad = _run_adaptive(
             q, p, accel_cm, pi, pj, pc, e_pair, spec.volumes.reshape(-1, 4), d, a_star,
             distance_tol, volume_tol, steps, dt_s, max_refine, floor, stiff, rtol, atol,
-            record_run, record_every, progress,
+            record_run, record_every, progress, guarded_step,
         )
         q, p, min_margin, ok_since = ad.q, ad.p, ad.min_margin, ad.ok_since
-        refined, rec = int(ad.short.sum()), ad.record
+        refined, rec = refined + int(ad.short.sum()), ad.record
         n_acc, n_rej = ad.accepted, ad.rejected
     else:
         if record_run is not None:
@@ -646,6 +645,7 @@ def _run_adaptive(
     record_run: int | None,
     record_every: int,
     progress: Callable[[int, int], None] | None,
+    guarded: Callable[..., tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]],
 ) -> _Adaptive:
     """Dormand-Prince 5(4) with a step size per run and barrier step guarding (see
     :func:`simulate`); every figure is sampled on the grid k * dt_s by quintic Hermite
@@ -659,24 +659,23 @@ def _run_adaptive(
     a_col = np.asarray(a_star, float)[:, None]
     sd = distance_tol * np.abs(d_col)
     sv = volume_tol * np.abs(a_col)
+    # a zero tolerance: only an exact match passes (b = inf otherwise)
+    isd = np.where(sd > 0, 1.0 / np.where(sd > 0, sd, 1.0), np.inf)
+    isv = np.where(sv > 0, 1.0 / np.where(sv > 0, sv, 1.0), np.inf)
     tv = [tup[:, v] for v in range(4)] if len(tup) else []
+    A_rows = [np.asarray(r, float) for r in _DP_A]
+    E_row = np.asarray(_DP_E, float)
 
     def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return (a[0] * b[0] + a[2] * b[2]) + a[1] * b[1]
+        return np.einsum("c...,c...->...", a, b)
 
-    def pair_r(Q: np.ndarray) -> np.ndarray:
-        X = Q[:, pj] - Q[:, pi]
-        return np.sqrt(dot(X, X))  # (P, K)
+    def pair_x(Q: np.ndarray) -> np.ndarray:
+        return Q[:, pj] - Q[:, pi]  # (3, P, K)
 
-    def margin(Q: np.ndarray) -> np.ndarray:
+    def margin_of_x(X: np.ndarray) -> np.ndarray:
         if not npair:
-            return np.full(Q.shape[-1], np.inf)
-        return (pair_r(Q) - pcol).min(axis=0)
-
-    def ratio(err: np.ndarray, scale: np.ndarray) -> np.ndarray:
-        out = np.where(err > 0, np.inf, 0.0)
-        np.divide(err, scale, out=out, where=np.broadcast_to(scale > 0, err.shape))
-        return out
+            return np.full(X.shape[-1], np.inf)
+        return (np.sqrt(dot(X, X)) - pcol).min(axis=0)
 
     def badness(Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(good, b) per column: the convergence test of the fixed-step integrator, and the
@@ -685,9 +684,11 @@ def _run_adaptive(
         good = np.ones(K, bool)
         b = np.zeros(K)
         if len(d):
-            err = np.abs(pair_r(Q)[e_pair] - d_col)
+            X = Q[:, pj[e_pair]] - Q[:, pi[e_pair]]
+            err = np.abs(np.sqrt(dot(X, X)) - d_col)
             good &= np.all(err <= sd, axis=0)
-            b = np.maximum(b, ratio(err, sd).max(axis=0))
+            with np.errstate(invalid="ignore"):
+                b = np.maximum(b, (err * isd).max(axis=0))
         if len(tv):
             qa, qb, qc, qm = (Q[:, v] for v in tv)
             u, w = qc - qa, qm - qa
@@ -696,35 +697,55 @@ def _run_adaptive(
                   + x[2] * (u[0] * w[1] - u[1] * w[0])) / 6.0
             err = np.abs(al - a_col)
             good &= np.all(err <= sv, axis=0)
-            b = np.maximum(b, ratio(err, sv).max(axis=0))
-        return good, b
+            with np.errstate(invalid="ignore"):
+                b = np.maximum(b, (err * isv).max(axis=0))
+        return good, np.nan_to_num(b, nan=np.inf)
 
-    def interp(c: tuple[np.ndarray, ...], th: np.ndarray, cols: np.ndarray,
-               basis: Callable[[np.ndarray], tuple[np.ndarray, ...]] = _hermite5) -> np.ndarray:
-        """Hermite combination of the six (3, N, M) coefficients at columns ``cols``."""
-        w = basis(th)
-        out = w[0] * c[0][..., cols]
-        for wk, ck in zip(w[1:], c[1:], strict=True):
+    def interp(Y0: np.ndarray, F0: np.ndarray, Y1: np.ndarray, F1: np.ndarray,
+               hh: np.ndarray, th: np.ndarray, cols: np.ndarray, velocity: bool = False
+               ) -> np.ndarray:
+        """q (or p) at theta ``th`` of the steps of columns ``cols``: quintic Hermite on
+        (q, p, u) at both ends of each step; (3, N, K)."""
+        h = hh[cols]
+        w = (_hermite5_dot if velocity else _hermite5)(th)
+        if velocity:
+            w = [w[0] / h, w[1], w[2] * h, w[3] / h, w[4], w[5] * h]
+        else:
+            w = [w[0], w[1] * h, w[2] * h * h, w[3], w[4] * h, w[5] * h * h]
+        out = w[0] * Y0[0][..., cols]
+        for wk, ck in zip(w[1:], (Y0[1], F0[1], Y1[0], Y1[1], F1[1]), strict=True):
             out += wk * ck[..., cols]
         return out
 
-    # working arrays (coordinate-major, active runs only), outputs in run order
-    Q = np.ascontiguousarray(q0.transpose(2, 1, 0))
-    P = np.ascontiguousarray(p0.transpose(2, 1, 0))
-    A = accel_cm(Q, P)
+    def fill(cnt: np.ndarray) -> np.ndarray:
+        """0, 1, .., cnt[0]-1, 0, 1, .., cnt[1]-1, ... (offsets of ragged ranges)."""
+        return np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+
+    # working arrays (active runs only): Y = (q, p), K[s] = (p, u) at stage s; (2, 3, N, M)
+    M = R
+    Y = np.empty((2, 3, N, M))
+    Y[0] = q0.transpose(2, 1, 0)
+    Y[1] = p0.transpose(2, 1, 0)
+    K = np.empty((7, 2, 3, N, M))
+    K[0, 0] = Y[1]
+    K[0, 1] = accel_cm(Y[0], Y[1])
     ids = np.arange(R)
     t = np.zeros(R)
     h = np.full(R, dt_s)
-    m0 = margin(Q)
+    X0 = pair_x(Y[0])
+    m0 = margin_of_x(X0)
+    V0 = pair_x(Y[1])
+    xv0 = dot(X0, V0)
+    vmax0 = np.sqrt(dot(V0, V0)).max(axis=0) if npair else np.zeros(R)
     mins = m0.copy()
-    good0, b_last = badness(Q)
+    good0, b_last = badness(Y[0])
     last_bad = np.where(good0, -1, 0)
     n_acc = np.zeros(R, int)
     n_rej = np.zeros(R, int)
     n_short = np.zeros(R, int)
     out_q = np.empty((R, N, 3))
     out_p = np.empty((R, N, 3))
-    out = {k: np.empty(R) for k in ("mins",)}
+    out_mins = np.empty(R)
     out_last_bad = np.empty(R, int)
     out_acc = np.empty(R, int)
     out_rej = np.empty(R, int)
@@ -733,8 +754,8 @@ def _run_adaptive(
 
     def record(Qs: np.ndarray, Ps: np.ndarray, ts: np.ndarray) -> None:
         """Append samples (3, N, K) of the recorded run at times ts (K,)."""
-        U = accel_cm(Qs, Ps)
-        r = pair_r(Qs) if npair else np.zeros((0, len(ts)))
+        U = accel_cm(np.ascontiguousarray(Qs), np.ascontiguousarray(Ps))
+        r = np.sqrt(dot(pair_x(Qs), pair_x(Qs))) if npair else np.zeros((0, len(ts)))
         for k in range(len(ts)):
             qk = Qs[..., k].T.copy()
             rec["t"].append(float(ts[k]))
@@ -746,108 +767,120 @@ def _run_adaptive(
             rec["m"].append(float((r[:, k] - pc).min()) if npair else math.inf)
 
     if record_run is not None:
-        record(Q[..., record_run : record_run + 1], P[..., record_run : record_run + 1],
+        record(Y[0][..., record_run : record_run + 1], Y[1][..., record_run : record_run + 1],
                np.zeros(1))
     next_report = 1
-    b_lo, b_hi = 0.5, 0.5  # "deep inside the tolerance" at both grid samples of a step
-    while len(ids):
+    b_deep = 0.5  # "deep inside the tolerance" at both grid samples of a step
+    while M:
         # step size: controller proposal, barrier guard, end of the run
-        hh = h.copy()
+        hh = h
+        near = np.zeros(M, bool)
         if npair:
-            V = P[:, pj] - P[:, pi]
-            vmax = np.sqrt(dot(V, V)).max(axis=0)
             mm = np.maximum(m0, floor)
-            with np.errstate(divide="ignore"):
-                cap = mm / (5.0 * np.maximum(vmax, stiff))
-                kin = mm / (5.0 * vmax)
-            # below dt: the fixed-step guard (closing speed and barrier stiffness); above it
-            # only the closing speed bounds the step (no step jumps across r = c)
-            cap = np.where(cap >= dt_s, np.maximum(kin, dt_s), cap)
-            np.minimum(hh, np.maximum(np.nan_to_num(cap, nan=h_min), h_min), out=hh)
-        np.minimum(hh, T - t, out=hh)
-        # Dormand-Prince stages
-        KP, KA = [P], [A]
-        for row in _DP_A[1:]:
-            sq = row[0] * KP[0]
-            sp = row[0] * KA[0]
-            for j in range(1, len(row)):
-                if row[j] != 0.0:
-                    sq += row[j] * KP[j]
-                    sp += row[j] * KA[j]
-            Qi = Q + hh * sq
-            Pi = P + hh * sp
-            KP.append(Pi)
-            KA.append(accel_cm(Qi, Pi))
-        Q1, P1, A1 = Qi, Pi, KA[-1]
-        eq = _DP_E[0] * KP[0]
-        ep = _DP_E[0] * KA[0]
-        for j in range(2, 7):
-            eq += _DP_E[j] * KP[j]
-            ep += _DP_E[j] * KA[j]
-        sc_q = atol + rtol * np.maximum(np.abs(Q), np.abs(Q1))
-        sc_p = atol + rtol * np.maximum(np.abs(P), np.abs(P1))
-        with np.errstate(invalid="ignore", over="ignore"):
-            err = np.maximum((np.abs(eq) / sc_q).max(axis=(0, 1)),
-                             (np.abs(ep) / sc_p).max(axis=(0, 1))) * hh
-            m1 = margin(Q1)
-            halved = (np.maximum(m1, floor) < 0.5 * np.maximum(m0, floor)) & np.isfinite(m0)
-            ok = (err <= 1.0) & ~halved
-            forced = hh <= h_min * (1.0 + 1e-9)
-            acc = ok | forced
-            fac = np.clip(0.9 * np.where(err > 0, err, 1e-10) ** -0.2, 0.2, 5.0)
-        fac = np.nan_to_num(fac, nan=0.2)
-        h = np.where(acc, hh * fac, np.maximum(hh * np.minimum(fac, np.where(halved, 0.5, 0.9)),
-                                               h_min))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                cap = mm / (5.0 * np.maximum(vmax0, stiff))
+                kin = mm / (5.0 * vmax0)
+            # near contact (the guard asks for less than dt): the fixed-step guarded RK4 of
+            # dt with its substeps; elsewhere only the closing speed bounds the step
+            near = ~(cap >= dt_s)
+            hh = np.minimum(hh, np.maximum(np.where(np.isnan(kin), dt_s, kin), dt_s))
+        # steps end on the grid k * dt (a step of h >= dt is cut down to whole dt's)
+        kt = np.floor(t / dt_s + 1e-9)
+        nxt = (kt + 1.0) * dt_s
+        hh = np.where(hh >= dt_s, np.floor((t + hh) / dt_s + 1e-9) * dt_s - t,
+                      np.minimum(hh, nxt - t))
+        hh = np.maximum(np.minimum(hh, T - t), min(h_min, 1e-12))
+        nr = np.flatnonzero(near)
+        if len(nr) < M:
+            # Dormand-Prince stages (stage 7 at the 5th-order solution: first same as last)
+            Kf = K.reshape(7, -1)
+            with np.errstate(over="ignore", invalid="ignore"):  # rejected (or near) steps
+                for s in range(1, 7):
+                    Ys = Y + hh * (A_rows[s] @ Kf[:s]).reshape(Y.shape)
+                    K[s, 0] = Ys[1]
+                    K[s, 1] = accel_cm(Ys[0], Ys[1])
+            Y1 = Ys
+            errv = hh * (E_row @ Kf).reshape(Y.shape)
+            sc = atol + rtol * np.maximum(np.abs(Y), np.abs(Y1))
+            with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+                err = (np.abs(errv) / sc).max(axis=(0, 1, 2))
+                X1 = pair_x(Y1[0])
+                m1 = margin_of_x(X1)
+                halved = (np.maximum(m1, floor) < 0.5 * np.maximum(m0, floor)) & np.isfinite(m0)
+                acc = ((err <= 1.0) & ~halved) | (hh <= h_min * (1.0 + 1e-9))
+                fac = np.clip(0.9 * np.maximum(err, 1e-10) ** -0.2, 0.2, 5.0)
+            fac = np.where(np.isnan(fac), 0.2, fac)
+            h = np.where(acc, hh * fac,
+                         np.maximum(hh * np.minimum(fac, np.where(halved, 0.5, 0.9)), h_min))
+        else:
+            Y1 = np.empty_like(Y)
+            m1 = np.empty(M)
+            acc = np.ones(M, bool)
+        smin_near = None
+        if len(nr):
+            base = np.minimum(nxt[nr] - t[nr], T - t[nr])
+            qn, pn, (smin_near, mn) = guarded(
+                Y[0][..., nr].transpose(2, 1, 0), Y[1][..., nr].transpose(2, 1, 0), m0[nr], base)
+            Y1[0][..., nr] = qn.transpose(2, 1, 0)
+            Y1[1][..., nr] = pn.transpose(2, 1, 0)
+            K[6, 0][..., nr] = Y1[1][..., nr]
+            K[6, 1][..., nr] = accel_cm(np.ascontiguousarray(Y1[0][..., nr]),
+                                        np.ascontiguousarray(Y1[1][..., nr]))
+            m1[nr] = mn
+            hh = hh.copy()
+            hh[nr] = base
+            h[nr] = dt_s
+            acc[nr] = True
+            X1 = pair_x(Y1[0])
         n_rej += ~acc
         a = np.flatnonzero(acc)
         if len(a):
             ta = t[a]
             ha = hh[a]
-            t1 = np.where(ha >= T - ta, T, ta + ha)
+            t1 = ta + ha
+            on_grid = np.abs(t1 / dt_s - np.round(t1 / dt_s)) < 1e-7
+            t1 = np.where(on_grid, np.round(t1 / dt_s) * dt_s, t1)
+            t1 = np.where(ha >= T - ta, T, t1)
             n_acc[a] += 1
-            n_short[a] += (ha < dt_s * (1.0 - 1e-9)) & (t1 < T)
-            coef = (Q, hh * P, hh * hh * A, Q1, hh * P1, hh * hh * A1)
+            n_short[a] += (ha < dt_s * (1.0 - 1e-9)) & (t1 < T) & ~near[a]
+            F0, F1 = K[0], K[6]
+            V1 = pair_x(Y1[1][..., a])
+            xv1 = dot(X1[..., a], V1)
             # grid samples k * dt in (t0, t1]
             k_first = np.floor(ta / dt_s + 1e-9).astype(int) + 1
             k_last = np.minimum(np.floor(t1 / dt_s + 1e-9).astype(int), steps)
             g = np.flatnonzero(k_last >= k_first)
             if len(g):
                 cols = a[g]
-                th = np.clip((k_last[g] * dt_s - ta[g]) / ha[g], 0.0, 1.0)
-                gd, bl = badness(interp(coef, th, cols))
-                kl = k_last[g]
+                kf, kl = k_first[g], k_last[g]
+                th = np.clip((kl * dt_s - ta[g]) / ha[g], 0.0, 1.0)
+                gd, bl = badness(interp(Y, F0, Y1, F1, hh, th, cols))
                 last_bad[cols] = np.where(gd, last_bad[cols], kl)
                 b_prev = b_last[cols]
                 b_last[cols] = bl
                 # the last sample is good: was an earlier sample of this step bad?
-                deep = (b_prev <= b_lo) & (bl <= b_hi)
-                need = np.flatnonzero(gd & ~deep & (kl > k_first[g]))
+                need = np.flatnonzero(gd & ((b_prev > b_deep) | (bl > b_deep)) & (kl > kf))
                 if len(need):
-                    cnt = kl[need] - k_first[g][need]
+                    cnt = kl[need] - kf[need]
                     rep_i = np.repeat(need, cnt)
-                    off = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-                    kk = k_first[g][rep_i] + off
+                    kk = kf[rep_i] + fill(cnt)
                     thk = (kk * dt_s - ta[g][rep_i]) / ha[g][rep_i]
-                    gk, _ = badness(interp(coef, thk, cols[rep_i]))
-                    bad_k = np.where(gk, -1, kk)
-                    np.maximum.at(last_bad, cols[rep_i], bad_k)
-            # minimum margin: step ends, and grid samples where some pair has its minimum
+                    gk, _ = badness(interp(Y, F0, Y1, F1, hh, thk, cols[rep_i]))
+                    np.maximum.at(last_bad, cols[rep_i], np.where(gk, -1, kk))
+                # minimum margin between step ends: grid samples where a pair turns round
+                if npair:
+                    turn = ((xv0[:, cols] <= 0) & (xv1[:, g] > 0)).any(axis=0)
+                    need = np.flatnonzero(turn)
+                    if len(need):
+                        cnt = kl[need] - kf[need] + 1
+                        rep_i = np.repeat(need, cnt)
+                        kk = kf[rep_i] + fill(cnt)
+                        thk = (kk * dt_s - ta[g][rep_i]) / ha[g][rep_i]
+                        mk = margin_of_x(pair_x(interp(Y, F0, Y1, F1, hh, thk, cols[rep_i])))
+                        np.minimum.at(mins, cols[rep_i], mk)
             mins[a] = np.minimum(mins[a], m1[a])
-            if npair and len(g):
-                X0 = Q[:, pj][..., cols] - Q[:, pi][..., cols]
-                V0 = P[:, pj][..., cols] - P[:, pi][..., cols]
-                X1 = Q1[:, pj][..., cols] - Q1[:, pi][..., cols]
-                V1 = P1[:, pj][..., cols] - P1[:, pi][..., cols]
-                turn = ((dot(X0, V0) <= 0) & (dot(X1, V1) > 0)).any(axis=0)
-                need = np.flatnonzero(turn)
-                if len(need):
-                    cnt = k_last[g][need] - k_first[g][need] + 1
-                    rep_i = np.repeat(need, cnt)
-                    off = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-                    kk = k_first[g][rep_i] + off
-                    thk = (kk * dt_s - ta[g][rep_i]) / ha[g][rep_i]
-                    mk = margin(interp(coef, thk, cols[rep_i]))
-                    np.minimum.at(mins, cols[rep_i], mk)
+            if smin_near is not None:
+                mins[nr] = np.minimum(mins[nr], smin_near)
             if record_run is not None:
                 hit = np.flatnonzero(ids[a] == record_run)
                 if len(hit):
@@ -857,39 +890,43 @@ def _run_adaptive(
                     if len(kk):
                         col = np.full(len(kk), a[j])
                         thk = np.clip((kk * dt_s - ta[j]) / ha[j], 0.0, 1.0)
-                        Qs = interp(coef, thk, col)
-                        Ps = interp(coef, thk, col, _hermite5_dot) / ha[j]
-                        record(Qs, Ps, kk * dt_s)
+                        record(interp(Y, F0, Y1, F1, hh, thk, col),
+                               interp(Y, F0, Y1, F1, hh, thk, col, velocity=True), kk * dt_s)
             # advance the accepted runs
-            Q[..., a] = Q1[..., a]
-            P[..., a] = P1[..., a]
-            A[..., a] = A1[..., a]
+            Y[..., a] = Y1[..., a]
+            K[0, ..., a] = K[6, ..., a]
             m0[a] = m1[a]
+            xv0[:, a] = xv1
+            if npair:
+                vmax0[a] = np.sqrt(dot(V1, V1)).max(axis=0)
             t[a] = t1
-        finite = np.isfinite(Q).all(axis=(0, 1))
+        finite = np.isfinite(Y[0]).all(axis=(0, 1))
         done = (t >= T) | ~finite
         if progress is not None:
-            frac = int(100 * (t.min() / T if len(t) else 1.0))
+            frac = int(100 * t.min() / T)
             if frac >= next_report:
                 progress(min(steps, int(round(frac * steps / 100))), steps)
                 next_report = frac + 1
         if done.any():
             f = np.flatnonzero(done)
             o = ids[f]
-            out_q[o] = Q[..., f].transpose(2, 1, 0)
-            out_p[o] = P[..., f].transpose(2, 1, 0)
-            out["mins"][o] = mins[f]
+            out_q[o] = Y[0][..., f].transpose(2, 1, 0)
+            out_p[o] = Y[1][..., f].transpose(2, 1, 0)
+            out_mins[o] = mins[f]
             out_last_bad[o] = np.where(finite[f], last_bad[f], steps)
             out_acc[o], out_rej[o], out_short[o] = n_acc[f], n_rej[f], n_short[f]
             k = np.flatnonzero(~done)
-            Q, P, A = (np.ascontiguousarray(x[..., k]) for x in (Q, P, A))
-            ids, t, h, m0, mins, b_last, last_bad = (
-                x[k] for x in (ids, t, h, m0, mins, b_last, last_bad))
+            M = len(k)
+            Y = np.ascontiguousarray(Y[..., k])
+            K = np.ascontiguousarray(K[..., k])
+            xv0 = xv0[:, k]
+            ids, t, h, m0, mins, b_last, last_bad, vmax0 = (
+                x[k] for x in (ids, t, h, m0, mins, b_last, last_bad, vmax0))
             n_acc, n_rej, n_short = n_acc[k], n_rej[k], n_short[k]
     if progress is not None and next_report <= 100:
         progress(steps, steps)
     return _Adaptive(
-        q=out_q, p=out_p, min_margin=out["mins"],
+        q=out_q, p=out_p, min_margin=out_mins,
         ok_since=np.where(out_last_bad >= 0, (out_last_bad + 1) * dt_s, 0.0),
         accepted=out_acc, rejected=out_rej, short=out_short, record=rec,
     )
@@ -901,3 +938,66 @@ def _volumes_of(tup: np.ndarray, q: np.ndarray) -> np.ndarray:
         return np.zeros(0)
     qa, qb, qc, qm = (q[tup[:, v]] for v in range(4))
     return np.einsum("...k,...k->...", qb - qa, cross(qc - qa, qm - qa)) / 6.0
+
+
+def _lean_accel_cm(
+    spec: FormationSpec, gains: Gains
+) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """The unsaturated law u = :func:`companion.formation.law.all_controls` for coordinate-major
+    (3, N, M) states, with fewer numpy operations than :func:`_fast_parts_cm` (no split into
+    repulsive and other parts; sums onto agents by one matmul per term kind). Equal to the law
+    up to floating-point rounding (sums in another order); used by the adaptive integrator."""
+    from .law import _TINY, SEPARATION_AXIS
+
+    t = _batch_table(spec)
+    eps = gains.barrier_epsilon_m
+    ka, kr, kv, kd = gains.k_a, gains.k_r, gains.k_v, gains.k_d
+    ed, ec = np.asarray(t.ed, float)[:, None], np.asarray(t.ec, float)[:, None]
+    nR, nc = np.asarray(t.nR, float)[:, None], np.asarray(t.nc, float)[:, None]
+    alpha = np.asarray(t.alpha, float)[:, None]
+    bd_e = barrier_distance(ec, eps)
+    kdc_e = (ed - ec) / ka if ka != 0.0 else None
+    B_e = np.ascontiguousarray(t.B_e)
+    B_n = np.ascontiguousarray(t.B_n)
+    B_v = np.ascontiguousarray(t.B_v) / 6.0
+    ax = SEPARATION_AXIS[:, None, None]
+    use_e = len(t.ei) > 0 and ka != 0.0
+    use_n = len(t.ni) > 0 and kr != 0.0
+    use_v = len(t.tup) > 0 and kv != 0.0
+    tv = [t.tup[:, v] for v in range(4)] if use_v else []
+    nl = len(t.tup)
+
+    def pull(X: np.ndarray, r: np.ndarray, coef: np.ndarray) -> np.ndarray:
+        """coef * X / r, with the separation axis for coincident agents."""
+        if (r > _TINY).all():
+            return X * (coef / r)
+        big = r > _TINY
+        return np.where(big, X * (coef / np.where(big, r, 1.0)), coef * ax)
+
+    def accel(Q: np.ndarray, P: np.ndarray) -> np.ndarray:
+        u = P * -kd
+        if use_e:
+            X = Q[:, t.ej] - Q[:, t.ei]
+            r = np.sqrt(np.einsum("cem,cem->em", X, X))
+            re = np.maximum(r, bd_e)
+            u += np.matmul(B_e, pull(X, r, (re - ed) / (kdc_e * (re - ec))))
+        if use_n:
+            X = Q[:, t.nj] - Q[:, t.ni]
+            r = np.sqrt(np.einsum("cem,cem->em", X, X))
+            u += np.matmul(B_n, pull(X, r, kr * repulsion_force_magnitude(r, nR, nc, eps)))
+        if use_v:
+            qa, qb, qc, qm = (Q[:, v] for v in tv)
+            rij, rik, rim = qb - qa, qc - qa, qm - qa
+            a = np.concatenate((rim - rij, rik, rim, rij), axis=1)
+            b = np.concatenate((rik - rij, rim, rij, rik), axis=1)
+            C = np.empty_like(a)
+            np.subtract(a[1] * b[2], a[2] * b[1], out=C[0])
+            np.subtract(a[2] * b[0], a[0] * b[2], out=C[1])
+            np.subtract(a[0] * b[1], a[1] * b[0], out=C[2])
+            a_now = np.einsum("clm,clm->lm", rij, C[:, nl : 2 * nl]) / 6.0
+            w = -kv * volume_slope(a_now - alpha, gains)
+            C *= np.tile(w, (4, 1))
+            u += np.matmul(B_v, C)
+        return u
+
+    return accel
