@@ -43,7 +43,7 @@ from rich.table import Table
 from companion.config import Mission, load_mission
 from companion.errors import UserError
 
-DEFAULT_CHUNK = 200
+DEFAULT_CHUNK = 1000
 MIRROR_PERTURBATION_M = 0.01
 
 
@@ -68,7 +68,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="simulated seconds per run (default: mission.duration_s)")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder (default: a fresh folder under runs/)")
-    p.add_argument("--dt", type=float, default=0.01, help="integration step, s (default 0.01)")
+    p.add_argument("--dt", type=float, default=0.01,
+                   help="sampling grid of the figures and step of the fixed-step integrator "
+                   "(and of its guarded substeps near contact), s (default 0.01)")
+    p.add_argument("--integrator", choices=("adaptive", "rk4"), default="adaptive",
+                   help="adaptive: Dormand-Prince 5(4) with a step per run (rtol 1e-8), the "
+                   "guarded RK4 near contact (default); rk4: fixed-step RK4 at --dt everywhere")
     p.add_argument("--half-width", type=float, default=None,
                    help="half-width of the random start cube, m (default 3 x (N/4)^(1/3))")
     p.add_argument("--saturate", action="store_true",
@@ -182,6 +187,7 @@ def handle(args: argparse.Namespace) -> int:
         max_accel_mps2=mission.limits.max_accel_mps2 if args.saturate else None,
         distance_tol=mission.phases.converged_distance_tol,
         volume_tol=mission.phases.converged_volume_tol,
+        integrator=args.integrator,
     )
     runs = args.runs
     chunks = [(a, min(a + args.chunk, runs)) for a in range(0, runs, args.chunk)]
@@ -215,6 +221,7 @@ def handle(args: argparse.Namespace) -> int:
         "start": how,
         "duration_s": float(res.duration_s),
         "dt_s": float(res.dt_s),
+        "integrator": res.integrator,
         "saturation_mps2": kw["max_accel_mps2"],
         "gains": dataclasses.asdict(gains),
         "distance_tol": kw["distance_tol"],

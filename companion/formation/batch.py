@@ -258,8 +258,8 @@ def simulate(
     progress: Callable[[int, int], None] | None = None,
     safety: SafetyParams = DEFAULT_SAFETY,
     integrator: Integrator = "adaptive",
-    rtol: float = 1e-6,
-    atol: float = 1e-7,
+    rtol: float = 1e-8,
+    atol: float = 1e-9,
 ) -> BatchResult:
     """Simulate R runs of the closed loop q' = p, p' = u(q, p) at once (ENU m, s).
 
