@@ -2,8 +2,8 @@
 
 Runs :func:`companion.formation.batch.simulate` (vectorised over runs; by default adaptive
 Dormand-Prince 5(4) with a step per run and the guarded RK4 near contact, ``--integrator rk4``
-for the fixed-step RK4 with barrier step guarding) in chunks, prints a rich summary table and writes ``DIR/report.json``; with one run
-it also writes PNG plots (``companion.plots``).
+for the fixed-step RK4 with barrier step guarding) in chunks, prints a rich summary table and
+writes ``DIR/report.json``; with one run it also writes PNG plots (``companion.plots``).
 
 Initial conditions (ENU m, zero velocity):
 * ``--runs 1``: the mission's configured ``start`` points;
