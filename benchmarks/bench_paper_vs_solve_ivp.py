@@ -114,14 +114,19 @@ def main() -> int:
     law = _ExactLaw(spec, gains)
     out = []
     t0, c0 = time.perf_counter(), time.process_time()
+    cpu_i = np.empty(k)
     for i in range(k):
+        ci = time.process_time()
         out.append(ivp_run(law, spec, q0[i], duration, res.dt_s, a.ivp_atol, dtol, vtol))
+        cpu_i[i] = time.process_time() - ci
     iw, ic = time.perf_counter() - t0, time.process_time() - c0
     evals = np.array([o["evaluations"] for o in out])
     print(f"solve_ivp LSODA rtol 1e-6 atol {a.ivp_atol:g} (t_eval on the {res.dt_s:g} s grid): "
           f"wall {1e3 * iw / k:.2f} ms/run, CPU {1e3 * ic / k:.2f} ms/run (total {iw:.1f} s); "
-          f"evaluations/run mean {evals.mean():.0f}, max {evals.max()}; incomplete "
-          f"{sum(not o['complete'] for o in out)}")
+          f"CPU per run median {1e3 * np.median(cpu_i):.1f} ms, p90 "
+          f"{1e3 * np.percentile(cpu_i, 90):.1f} ms, max {1e3 * cpu_i.max():.0f} ms; "
+          f"evaluations/run mean {evals.mean():.0f}, median {np.median(evals):.0f}, max "
+          f"{evals.max()}; incomplete {sum(not o['complete'] for o in out)}")
     print(f"ratio per run: wall {(iw / k) / (bw / a.runs):.1f}x, CPU "
           f"{(ic / k) / (bc / a.runs):.1f}x; load average after {os.getloadavg()[0]:.2f}")
 
