@@ -89,7 +89,7 @@ class BatchResult:
     final_speed_mps: np.ndarray  # max_i |p_i| at the end
     final_q_m: np.ndarray  # (R, N, 3)
     final_p_mps: np.ndarray  # (R, N, 3)
-    refined_steps: int  # number of (run, step) pairs that needed substeps
+    refined_steps: int  # number of (run, step) pairs that needed barrier-guard substeps
     trajectory: Trajectory | None
     barrier_epsilon_used_m: float = 0.0  # the barrier epsilon actually simulated
     diverged: np.ndarray | None = None  # bool: the state became non-finite (should not happen)
@@ -450,7 +450,7 @@ def simulate(
             record_run, record_every, progress, guarded_step,
         )
         q, p, min_margin, ok_since = ad.q, ad.p, ad.min_margin, ad.ok_since
-        refined, rec = refined + int(ad.short.sum()), ad.record
+        rec = ad.record  # refined: the guarded (near-contact) steps split into substeps
         n_acc, n_rej = ad.accepted, ad.rejected
     else:
         if record_run is not None:
