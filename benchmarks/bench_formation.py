@@ -6,8 +6,9 @@ Usage (from the repository root):
 
 Prints: agent_control time (mean, p50 in microseconds) for an agent with 4 neighbours and 2
 volume tuples (S4 bipyramid, agent 1) and for a K4 agent (3 neighbours, 1 tuple); batch
-throughput in agent-steps per second (an agent-step = one agent advanced by one outer RK4
-step of dt = 0.01 s, i.e. 4 law evaluations) and the wall time of the whole batch on the
+throughput in agent-steps per second (an agent-step = one agent advanced by one grid step
+of dt = 0.01 s: 4 law evaluations with the fixed-step RK4; with the default adaptive
+integrator a grid step costs far fewer) and the wall time of the whole batch on the
 paper mission (K4, d = 2 m, rho = 0.5 m, default gains), with its outcome counts.
 """
 
