@@ -793,7 +793,16 @@ def _run_adaptive(
                np.zeros(1))
     next_report = 1
     b_deep = 0.5  # "deep inside the tolerance" at both grid samples of a step
+    # bounded loop: near contact a round advances dt (the guarded substeps are inside it), so
+    # only error-controlled steps shorter than dt and rejections add rounds beyond ``steps``
+    max_rounds = 50 * steps + 10_000
+    rounds = 0
     while M:
+        rounds += 1
+        if rounds > max_rounds:
+            raise RuntimeError(
+                f"adaptive integrator: {M} run(s) still at t = {t.min():.6g} s after "
+                f"{max_rounds} rounds; use integrator='rk4' (or looser rtol/atol)")
         # step size: controller proposal, barrier guard, end of the run
         hh = h
         near = np.zeros(M, bool)
