@@ -122,6 +122,22 @@ def test_paper_tetrahedron_px4_flies_to_success(tmp_path: Path) -> None:
     assert again["min_margin_m"] == pytest.approx(first["min_margin_m"])
 
 
+@pytest.mark.slow
+def test_tetrahedron_4m_flies_on_the_realistic_response(tmp_path: Path) -> None:
+    """Issue 9: a formation of another size on the realistic PX4 vehicle (PX4 SIH response,
+    EKF2-like estimate errors, real timing): the flown command converges by the mission's
+    GPS-grade criterion, and the TRUE pair margin never drops below 0.2 m."""
+    out = tmp_path / "run"
+    res = run_cli("sim-bridge", *fly_args("configs/tetrahedron_4m.toml", out, 17740,
+                  "--response", "realistic", "--no-plots"), timeout=500)  # fmt: skip
+    assert res.returncode == 0, res.stdout + res.stderr
+    report = json.loads((out / "report.json").read_text())
+    check_success(report, 4, "px4", 50.0)
+    assert report["response"] == "realistic" and report["margin_source"] == "truth"
+    assert report["min_margin_m"] >= 0.2, report["min_margin_m"]
+    assert_nothing_left(out, 8)
+
+
 ARDUPILOT_MISSION = "configs/bipyramid5.toml"
 
 
