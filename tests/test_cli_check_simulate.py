@@ -165,7 +165,7 @@ def _variant(tmp_path: Path, *subs: tuple[str, str]) -> str:
     text = (REPO_ROOT / PAPER).read_text()
     for old, new in subs:
         assert old in text, old
-        text = text.replace(old, new)
+        text = text.replace(old, new)  # every occurrence
     path = tmp_path / "m.toml"
     path.write_text(text)
     return str(path)
@@ -196,3 +196,17 @@ def test_check_warns_when_the_damping_is_thin(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr
     out = " ".join(proc.stdout.split())  # rich wraps long lines
     assert "thinly damped" in out and "1 warning(s)" in out
+
+
+def test_check_warns_when_the_estimate_is_too_coarse_for_the_formation(tmp_path: Path) -> None:
+    """d = 2 m with 1.5 m diameters leaves 0.5 m of clearance: below 3 sigma of two PX4 EKF2
+    estimates (about 1 m) on the realistic response, fine on the ideal (exact) one."""
+    subs = [("diameter_m = 0.5", "diameter_m = 1.5")]
+    ideal = run_cli("companion", "check", _variant(tmp_path, *subs))
+    assert ideal.returncode == 0 and "pairs can touch in truth" not in ideal.stdout
+    path = _variant(tmp_path, *subs, ('response = "ideal"', 'response = "realistic"'))
+    proc = run_cli("companion", "check", path)
+    out = " ".join(proc.stdout.split())
+    assert proc.returncode == 0, proc.stderr
+    assert "estimate px4_ekf2: relative position error ~0.33 m" in out
+    assert "smallest clearance in the target 0.50 m" in out and "pairs can touch in truth" in out

@@ -43,6 +43,7 @@ def handle(args: argparse.Namespace) -> int:
     if not args.quiet:
         print_summary(console, mission, spec, report)
     flight_warnings = check_flight_stability(console, mission, quiet=args.quiet)
+    flight_warnings += check_estimate_clearance(console, mission, spec, quiet=args.quiet)
     warnings = mission.warnings + list(getattr(report, "warnings", [])) + flight_warnings
     console.print(
         f"[bold green]valid[/]: {mission.path}: {spec.n} agents, {len(spec.edges)} edges, "
@@ -104,6 +105,44 @@ def check_flight_stability(console: Console, mission: Mission, quiet: bool = Fal
            f"damping ratio {st.zeta:.2f} at {st.omega_radps:.2f} rad/s); {suggestion}")
     if st.zeta <= 0.0:
         raise UserError(msg)
+    if not quiet:
+        console.print(f"[yellow]warning[/]: {escape(msg)}")
+    return [msg]
+
+
+#: clearance kept against the relative position error of two independent estimates
+CLEARANCE_SIGMAS = 3.0
+
+
+def check_estimate_clearance(console: Console, mission: Mission, spec,
+                             quiet: bool = False) -> list[str]:
+    """Warn when the target formation's clearance r_ij - c_ij is smaller than
+    :data:`CLEARANCE_SIGMAS` x the relative position error of two vehicles' estimates
+    (sqrt 2 x the worst horizontal position std of the mission's ``[vehicle] estimate`` model,
+    :func:`flightmodel.estimate.expected_figures`): the companions cannot see their true
+    positions better than their estimates, so such a formation can touch in truth."""
+    from flightmodel.estimate import estimate_params, expected_figures
+
+    v = mission.vehicle
+    est = estimate_params(v.estimate, v.autopilot, v.response)
+    if not est.enabled or spec.target_enu_m is None:
+        return []
+    sigma_rel = float(np.sqrt(2.0) * np.max(expected_figures(est)["pos_std_m"][:2]))
+    q = np.asarray(spec.target_enu_m, float)
+    r = np.linalg.norm(q[:, None] - q[None], axis=-1)
+    gap = r - np.asarray(spec.collision_distance_m, float)
+    np.fill_diagonal(gap, np.inf)
+    worst = float(gap.min())
+    need = CLEARANCE_SIGMAS * sigma_rel
+    if not quiet:
+        console.print(f"estimate {est.name}: relative position error ~{sigma_rel:.2f} m (1 sigma); "
+                      f"smallest clearance in the target {worst:.2f} m")
+    if worst >= need:
+        return []
+    msg = (f"{mission.path}: formation: the target's smallest clearance r - c = {worst:.2f} m is "
+           f"below {CLEARANCE_SIGMAS:g} x the relative error of two {est.name} estimates "
+           f"({need:.2f} m): pairs can touch in truth; widen the formation or use a better "
+           f"estimate (RTK)")
     if not quiet:
         console.print(f"[yellow]warning[/]: {escape(msg)}")
     return [msg]
