@@ -108,8 +108,9 @@ class ControllerSection(_Section):
     schedule: bool = True
     min_damping: float = Field(0.3, gt=0.0, lt=1.0, description="damping ratio the schedule keeps")
     volume_lead_s: float = Field(0.6, ge=0.0, le=5.0)
-    velocity_filter_s: float = Field(0.5, gt=0.0, le=10.0)
+    velocity_filter_s: float = Field(1.0, gt=0.0, le=10.0)
     position_blend_s: float = Field(0.5, gt=0.0, le=30.0)
+    bias_filter_s: float = Field(3.0, gt=0.0, le=60.0)
     bias_limit_mps2: float = Field(1.0, ge=0.0, le=10.0)
     anchor: Literal["centroid", "none"] = "centroid"
     k_anchor: float = Field(0.2, ge=0.0, le=10.0, description="anchor stiffness, 1/s^2")

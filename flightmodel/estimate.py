@@ -23,7 +23,9 @@ grow without bound. The smallest model with those three properties, per axis, is
   velocity at about ``std(x_p) / tau_a`` m/s, as measured;
 * plus white sample noise (each output sample independent, of std ``vel_white`` /
   ``pos_white``), the GPS/EKF-update jitter, and on the vertical axis a constant offset per
-  vehicle of random sign and magnitude uniform in ``vert_bias_m`` (baro/GPS height offset).
+  vehicle of magnitude uniform in ``vert_bias_m`` (baro/GPS height offset), of the sign
+  ``vert_bias_sign`` for every vehicle of a model (SITL vehicles share one sensor model), or
+  of random sign per vehicle when that is 0.
 
 The continuous model is discretised exactly (``scipy.linalg.expm``, Van Loan's method for the
 noise covariance), and the state starts from its stationary distribution (an EKF that has
@@ -78,6 +80,10 @@ class EstimateParams:
     pos_white_m: Vec3 = (0.0, 0.0, 0.0)
     """std of the white (per output sample) position noise [m]"""
     vert_bias_m: tuple[float, float] = (0.0, 0.0)
+    vert_bias_sign: float = 0.0
+    """sign of the vertical offset: +1 / -1 = that sign for every vehicle (a SITL's vehicles
+    share one airframe and sensor model, so their height offsets agree in sign; REAL_SITL.md
+    reports one 0.2-0.4 m range), 0 = random per vehicle (independent real sensors)"""
     """range of |vertical position offset| [m]: per vehicle, uniform, random sign"""
 
     @property
@@ -101,6 +107,7 @@ PX4_EKF2 = EstimateParams(
     vel_white_mps=(0.05, 0.05, 0.05),
     pos_white_m=(0.03, 0.03, 0.03),
     vert_bias_m=(0.2, 0.4),
+    vert_bias_sign=1.0,
 )
 """PX4 EKF2 on SIH. Velocity error RMS 0.34 / 0.185 / 0.125 m/s (E/N/U; measured 0.32-0.36,
 0.15-0.22, 0.09-0.16), position error std 0.233 / 0.126 / 0.087 m (measured 0.22-0.24,
@@ -117,6 +124,7 @@ ARDUPILOT_EKF3 = EstimateParams(
     vel_white_mps=(0.005, 0.005, 0.005),
     pos_white_m=(0.005, 0.005, 0.005),
     vert_bias_m=(0.02, 0.08),
+    vert_bias_sign=1.0,
 )
 """ArduCopter EKF3 (SITL GPS). Small errors: velocity error RMS 2.5 cm/s horizontally, position
 error std 2.1 cm (the formation's edges settle at 2-5 cm), position-vs-integrated-velocity drift
@@ -304,6 +312,8 @@ class EstimateBatch:
         lo, hi = params.vert_bias_m
         u = scipy.special.ndtr(n0[..., 6])  # uniform in (0, 1)
         sign = np.where(n0[..., 7] >= 0.0, 1.0, -1.0)
+        if params.vert_bias_sign != 0.0:
+            sign = np.full(sign.shape, math.copysign(1.0, params.vert_bias_sign))
         self._bias[..., 2] = sign * (lo + (hi - lo) * u)
         self._output(_normals(keys, _INIT_COUNTER + 1, 6))
 

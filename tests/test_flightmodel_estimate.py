@@ -68,8 +68,11 @@ def test_px4_position_error_std_and_vertical_offset(px4_run):
     # vertical error averages to within +-0.05 m (3 sigma), hence the wider bounds per vehicle
     assert np.all((offsets > 0.15) & (offsets < 0.45)), offsets
     assert within(offsets.mean(), 0.3), offsets.mean()
-    # both signs occur over 100 vehicles, horizontally no offset
-    assert (pe[..., 2].mean(axis=0) > 0).any() and (pe[..., 2].mean(axis=0) < 0).any()
+    # one sign for every vehicle of the model (vert_bias_sign), horizontally no offset: the
+    # relative height offset of two vehicles is at most 0.2 m
+    assert np.all(pe[..., 2].mean(axis=0) > 0)
+    rel = pe[..., 2].mean(axis=0)
+    assert rel.max() - rel.min() < 0.3
     assert np.all(np.abs(pe[..., :2].mean(axis=(0, 1))) < 0.03)
 
 
@@ -194,3 +197,13 @@ def test_resolver():
     assert set(ESTIMATES) == {"auto", "none", "px4_ekf2", "ardupilot_ekf3"}
     with pytest.raises(ValueError, match="estimate: unknown 'ekf9'"):
         estimate_params("ekf9", "px4", "realistic")
+
+
+def test_random_sign_vertical_offset_when_the_model_says_so():
+    import dataclasses
+
+    from flightmodel.estimate import PX4_EKF2, EstimateBatch
+
+    est = EstimateBatch(dataclasses.replace(PX4_EKF2, vert_bias_sign=0.0), (200,), seed=3)
+    off = est.pos_err_m[..., 2]
+    assert (off > 0.1).any() and (off < -0.1).any()

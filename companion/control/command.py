@@ -10,31 +10,36 @@ flown command, per agent and control step of ``dt`` seconds, is OURS (the paper 
    distance. Evaluating E12 in coordinates q / s and scaling the result by s is the same as
    gains k_a s^2, k_r s^2, k_v / s^4 (pseudo-Huber delta s^3), k_d unchanged. Every formation
    then has the paper's time constants; without it the volume term's stiffness grows like L^4
-   and the edges' falls like 1 / L^2 (the 3 m bipyramid limit-cycled, the 8 m tetrahedron
-   diverged).
-2. **Filtered velocity** for the damping term: a first-order filter with time constant
-   ``velocity_filter_s`` of the estimate, predicted with the command sent the step before
-   (a complementary filter: the command supplies the fast part, the estimate the slow part),
-   so EKF velocity noise is not fed straight into the command.
-3. **Integral action** on the formation restoring command g = -grad P (edges, volumes,
-   repulsion) plus the anchor: xi' = k_i (g + a_anchor), added to the command, each component
-   clamped to ``integral_limit_mps2``, frozen while the command is saturated (anti-windup).
-   It removes the standing errors of realisation biases (0.2-0.4 m/s^2 on PX4). For one mode
-   of stiffness K the loop is s^3 + k_d s^2 + K s + k_i K: stable for every K iff k_i < k_d.
+   and the edges' falls like 1 / L^2 (in flight the 3 m bipyramid limit-cycled and the 4 m
+   tetrahedron diverged).
+2. **Observed velocity**: the damping uses an observer's velocity, not the EKF's raw one. Its
+   input is a complementary velocity (:func:`blend_velocity`: the velocity estimate
+   high-passed plus the GPS-anchored position estimate's derivative low-passed, which removes
+   the slow wander of an EKF's velocity error, the part that moves a formation), and its model
+   is the command sent the step before through the response's modelled lag and drag
+   (:func:`observe`), so it filters without lagging the commanded motion.
+3. **Realisation-bias rejection**: the same observer estimates the steady difference between
+   the commanded and the realised acceleration (0.16-0.42 m/s^2 on PX4 SIH: tilt and
+   hover-thrust estimate errors), slowly (``bias_filter_s``), and the command subtracts it.
+   A PD law without it leaves standing errors of bias / stiffness (over 1 m on PX4).
 4. **Anchor of the common mode** (``anchor = "centroid"``): the law is translation-invariant,
    so on a biased vehicle the whole formation drifts (10 m in 60 s on PX4). Every agent adds
    the same a_anchor = -k_anchor (c - c*), c = the centroid of the agents it sees (its own
    estimate and the others' last states), c* = the anchor point (default: the centroid of the
    mission's start points, moving with the mission's motion reference). Equal for every agent
    that sees the same states, so it moves the formation without distorting it.
-5. **Priority saturation** to ``max_accel``: repulsion first, then the damping, then the
-   restoring, anchor and integral terms (each level scaled to fit what is left), so the
-   command keeps its damping under saturation (no bang-bang limit cycle).
+5. **Priority saturation** to ``max_accel``: repulsion (minus the bias) first, then the
+   damping, then the restoring and anchor terms (each level scaled to fit what is left), so
+   the command keeps its damping under saturation (no bang-bang limit cycle).
+6. **Volume lead and gain schedule** (:mod:`companion.control.setup`): the volume error is
+   taken at alpha + ``volume_lead_s`` d(alpha)/dt, which damps the stiff volume mode, and
+   k_a, k_r, k_v are scaled by the largest factor that keeps the linearised flown loop's
+   worst mode damped (:mod:`companion.control.stability`) on the mission's vehicle response.
 
 The safety filter (:mod:`companion.formation.safety`) runs after this, on every path.
 
 ``law = "paper"`` selects the exact E12 with priority saturation (repulsion first) and no
-filter, integral or anchor: the paper's behaviour, kept selectable.
+observer, lead, schedule or anchor: the paper's behaviour, kept selectable.
 
 Every function is vectorised over leading axes (runs, agents): the companion calls it with
 one agent's (3,) arrays, the flight-model simulator with (runs, N, 3) arrays.
@@ -62,8 +67,11 @@ class FlightParams:
     k_d: float = 2.0
     """damping on the agent's own (filtered) velocity, 1/s (the mission's k_d)"""
     max_accel_mps2: float = 4.0
-    velocity_filter_s: float = 0.5
+    velocity_filter_s: float = 1.0
     """observer time constant 1 / omega_o (s): velocity filter and bias estimate"""
+    bias_filter_s: float = 3.0
+    """time constant of the bias estimate (s): biases are steady, so slower than the
+    velocity filter, which keeps the EKF's velocity noise out of it"""
     bias_limit_mps2: float = 1.0
     """bound on each component of the estimated realisation bias (m/s^2)"""
     position_blend_s: float = 0.6
@@ -156,21 +164,24 @@ def observe(state: CommandState, v_meas_mps: np.ndarray, dt_s: float, p: FlightP
     """Velocity and realisation-bias observer (ENU), updates ``state``; returns (v, bias).
 
     Model: v' = a_model - drag v + b, a_model' = (u_sent - a_model) / lag (the command sent
-    the step before), b' = 0. Second-order observer with both poles at -omega_o,
-    omega_o = 1 / ``velocity_filter_s``: v += 2 omega_o e dt, b += omega_o^2 e dt on the
-    innovation e = v_meas - v_pred. b is clamped to +-``bias_limit_mps2``. The first call
+    the step before), b' = 0. Observer on the innovation e = v_meas - v_pred:
+    v += (2 / T_v) e dt, b += e dt / (T_v T_b), T_v = ``velocity_filter_s``,
+    T_b = ``bias_filter_s``: for T_b >> T_v the velocity follows in about T_v / 2 and the bias
+    in about 2 T_b (poles near -2 / T_v and -1 / (2 T_b)). b is clamped to
+    +-``bias_limit_mps2``. The first call
     (``started`` False) takes the measurement as it is; a non-finite measurement keeps the
     prediction.
     """
     v = np.asarray(v_meas_mps, dtype=float)
-    wo = 1.0 / max(p.velocity_filter_s, dt_s)
+    tv = max(p.velocity_filter_s, dt_s)
+    tb = max(p.bias_filter_s, dt_s)
     k_lag = dt_s / max(p.lag_s, dt_s)
     state.a_model = state.a_model + k_lag * (state.last_u - state.a_model)
     pred = state.v_filt + dt_s * (state.a_model - p.drag_per_s * state.v_filt + state.bias)
     ok = np.isfinite(v)
     e = np.where(ok, np.where(ok, v, 0.0) - pred, 0.0)
-    new_v = pred + min(1.0, 2.0 * wo * dt_s) * e
-    new_b = np.clip(state.bias + wo * wo * dt_s * e, -p.bias_limit_mps2, p.bias_limit_mps2)
+    new_v = pred + min(1.0, 2.0 * dt_s / tv) * e
+    new_b = np.clip(state.bias + dt_s / (tv * tb) * e, -p.bias_limit_mps2, p.bias_limit_mps2)
     st = state.started[..., None]
     state.v_filt = np.where(st, new_v, np.where(ok, v, 0.0))
     state.bias = np.where(st, new_b, 0.0)

@@ -56,7 +56,8 @@ def loop_model(mission: Any, response: ResponseParams, k_d: float) -> LoopModel:
         drag_per_s=response.drag_per_s,
         delay_s=1.0 / rate + TRANSPORT_DELAY_S,
         rate_hz=rate,
-        velocity_filter_s=float(c.velocity_filter_s) if c.law == "flight" else 1e-4,
+        # the observer's velocity follows with time constant T_v / 2 (command.observe)
+        velocity_filter_s=0.5 * float(c.velocity_filter_s) if c.law == "flight" else 1e-4,
         k_i=0.0,
         k_anchor=float(c.k_anchor) if (c.law == "flight" and c.anchor == "centroid") else 0.0,
     )
@@ -98,6 +99,7 @@ def flight_setup(mission: Any, response: str | None = None,
         velocity_filter_s=float(c.velocity_filter_s),
         position_blend_s=float(c.position_blend_s),
         bias_limit_mps2=float(c.bias_limit_mps2),
+        bias_filter_s=float(c.bias_filter_s),
         lag_s=resp.lag_s + ATTITUDE_LAG_S,
         drag_per_s=resp.drag_per_s,
         anchor=c.anchor,
