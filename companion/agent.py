@@ -93,6 +93,8 @@ class Agent:
         zenoh_base_port: int | None = None,
         link: Any = None,
         mesh: Any = None,
+        response: str | None = None,
+        autopilot: str | None = None,
     ) -> None:
         self.mission = mission
         self.agent_id = int(agent_id)
@@ -124,7 +126,7 @@ class Agent:
         self.obstacle_range = np.where(np.isfinite(d_row), d_row, big_r)
         self.zenoh_base_port = zenoh_base_port
         # the flown command (companion.control): gains, schedule, observer state
-        self.flight = flight_setup(mission)
+        self.flight = flight_setup(mission, response, autopilot)
         self.cmd_state = flown.CommandState.zeros()
         self._obs_v: np.ndarray | None = None
         self._bias = np.zeros(3)
@@ -691,7 +693,12 @@ def run_agent(
     mavlink_url: str | None = None,
     log_dir: str | Path = ".",
     zenoh_base_port: int | None = None,
+    response: str | None = None,
+    autopilot: str | None = None,
 ) -> int:
-    """Run one companion to the end (blocking); returns the exit status (0 = completed)."""
-    agent = Agent(mission, agent_id, mavlink_url, log_dir, zenoh_base_port)
+    """Run one companion to the end (blocking); returns the exit status (0 = completed).
+    ``response`` / ``autopilot``: the vehicle the flown command's schedule assumes (default:
+    the mission's ``[vehicle]`` fields)."""
+    agent = Agent(mission, agent_id, mavlink_url, log_dir, zenoh_base_port,
+                  response=response, autopilot=autopilot)
     return asyncio.run(agent.run())

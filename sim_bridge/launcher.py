@@ -458,6 +458,7 @@ class Launcher:
                 self.opts.python, "-m", "companion", "run", str(self.opts.mission_path),
                 "--agent", str(agent), "--mavlink", f"udpin://127.0.0.1:{API_PORT_BASE + b + i}",
                 "--log", str(self.out_dir),
+                "--response", self.response, "--autopilot", self.autopilot,
             ]  # fmt: skip
             if self.opts.zenoh_base_port is not None:
                 cmd += ["--zenoh-base-port", str(self.opts.zenoh_base_port)]

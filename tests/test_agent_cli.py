@@ -20,6 +20,14 @@ def test_run_bad_mavlink_url_and_missing_file(tmp_path):
     assert r.returncode == 2 and "file not found" in r.stderr
 
 
+def test_run_bad_schedule_response_or_autopilot():
+    r = run_cli("companion", "run", PAPER, "--agent", "1", "--response", "wobbly", timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "--response: 'wobbly' unknown" in r.stderr and "px4_sih" in r.stderr
+    r = run_cli("companion", "run", PAPER, "--agent", "1", "--autopilot", "inav", timeout=60)
+    assert r.returncode == 2 and "--autopilot: 'inav' unknown" in r.stderr
+
+
 def test_ctl_with_no_agent_running_reaches_nobody():
     r = run_cli(
         "companion", "ctl", PAPER, "abort", "--zenoh-base-port", "17690", "--timeout", "0.5",

@@ -38,6 +38,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="override [transport] base_port (agent index i listens on base + i)",
     )
+    p.add_argument(
+        "--response",
+        default=None,
+        metavar="NAME",
+        help="vehicle response the flown command's gain schedule assumes (ideal, realistic, "
+        "px4_sih, arducopter; default: the mission's [vehicle] response)",
+    )
+    p.add_argument(
+        "--autopilot",
+        default=None,
+        metavar="px4|ardupilot",
+        help="autopilot flavour that 'realistic' stands for in the schedule (default: the "
+        "mission's [vehicle] autopilot; the link itself detects the flavour)",
+    )
     p.set_defaults(func=handle)
 
 
@@ -55,13 +69,20 @@ def handle(args: argparse.Namespace) -> int:
             parse_udp_url(args.mavlink)
         except ValueError as exc:
             raise UserError(f"--mavlink: {exc}; e.g. udpin://0.0.0.0:14540") from None
+    from flightmodel.response import AUTOPILOTS, RESPONSES
+
+    if args.response is not None and args.response not in RESPONSES:
+        raise UserError(f"--response: {args.response!r} unknown; use one of {', '.join(RESPONSES)}")
+    if args.autopilot is not None and args.autopilot not in AUTOPILOTS:
+        raise UserError(f"--autopilot: {args.autopilot!r} unknown; use px4 or ardupilot")
     port = args.zenoh_base_port
     if port is not None and not 1024 <= port <= 65535 - len(mission.agents):
         raise UserError(f"--zenoh-base-port: {port} out of range; use 1024..{65535 - 100}")
     try:
         from companion.agent import run_agent
 
-        return run_agent(mission, args.agent, args.mavlink, args.log, port)
+        return run_agent(mission, args.agent, args.mavlink, args.log, port,
+                         response=args.response, autopilot=args.autopilot)
     except OSError as exc:
         raise UserError(f"--log: {args.log}: {exc.strerror}; give a writable directory") from None
     except KeyboardInterrupt:
