@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import select
 import subprocess
 import sys
 import time
@@ -22,7 +23,7 @@ from companion.errors import UserError
 from sim_bridge.vehicle import EmulatedVehicle
 from tests.conftest import REPO_ROOT, cli_env
 from tests.test_config import MINIMAL
-from tests.test_sim_mavlink import sigterm, wait_ready
+from tests.test_sim_mavlink import sigterm
 
 DT = 0.004  # the emulator's default tick (250 Hz)
 
@@ -32,15 +33,21 @@ def hover(v: EmulatedVehicle, seconds: float, settle_s: float = 15.0):
     ``settle_s``: returns (truth (K, 6), estimate (K, 6)) ENU pos+vel, and the final mode."""
     t = 0.0
     ap = v.autopilot
+    for _ in range(int(10.0 / DT)):  # boot until the autopilot is armable (bounded)
+        v.tick(t, DT)
+        t += DT
+        if ap.arm(t).ok:
+            break
+    assert ap.armed
     if ap.flavour == "ardupilot":
         assert ap.set_mode(t, 1, 4).ok  # GUIDED
-    assert ap.arm(t).ok
     assert ap.takeoff(t, math.nan if ap.flavour == "px4" else 3.0).ok
     truth, est = [], []
+    t_takeoff = t
     for k in range(int((settle_s + seconds) / DT)):
         v.tick(t, DT)
         t += DT
-        if t > settle_s and k % 5 == 0:
+        if t > t_takeoff + settle_s and k % 5 == 0:
             truth.append(np.concatenate(v.true_enu()))
             est.append(np.concatenate(v.estimate_enu()))
     return np.array(truth), np.array(est), ap.mode
@@ -184,6 +191,22 @@ def test_mission_vehicle_estimate_and_seed_fields() -> None:
         assert str(exc.value).startswith(want) and "\n" not in str(exc.value)
 
 
+def wait_ready(proc: subprocess.Popen, timeout_s: float = 30.0) -> str:
+    """The vehicle's "ready" line (bounded; on timeout the vehicle is killed, then reported)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        r, _, _ = select.select([proc.stdout], [], [], 0.2)
+        if r:
+            line = proc.stdout.readline()
+            if "ready" in line:
+                return line
+            if line == "" and proc.poll() is not None:
+                break
+    proc.kill()
+    _, err = proc.communicate(timeout=10)
+    raise AssertionError(f"vehicle not ready: rc={proc.returncode} err={err[:500]}")
+
+
 def _positions(m: mavutil.mavfile, seconds: float) -> np.ndarray:
     out = []
     deadline = time.monotonic() + seconds
@@ -199,9 +222,13 @@ def test_cli_telemetry_carries_the_error_only_when_realistic(spawn, tmp_path: Pa
     """Two real emulators over UDP (pymavlink): realistic reports truth + EKF error, ideal the
     truth; the realistic one writes its truth log."""
     truth_path = tmp_path / "truth_46.jsonl"
+    # fast timing: position from the first tick (the real timing's estimator warm-up is
+    # tested with the timing)
     real = spawn("sim-bridge", "vehicle", "--instance", "46", "--gcs-port", "0",
-                 "--response", "realistic", "--seed", "5", "--truth-log", str(truth_path))
-    ideal = spawn("sim-bridge", "vehicle", "--instance", "47", "--gcs-port", "0")
+                 "--response", "realistic", "--seed", "5", "--truth-log", str(truth_path),
+                 "--timing", "fast")
+    ideal = spawn("sim-bridge", "vehicle", "--instance", "47", "--gcs-port", "0",
+                  "--timing", "fast")
     assert "estimate auto" in wait_ready(real)
     wait_ready(ideal)
     links = {}
