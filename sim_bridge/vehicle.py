@@ -75,8 +75,8 @@ class EmulatedVehicle:
         """Create and bind the vehicle (raises OSError when a port is taken or the truth log
         cannot be opened, ValueError on bad arguments). ``response``: a name of
         :data:`flightmodel.response.RESPONSES` ("realistic" follows ``autopilot``);
-        ``response_bias_enu``: the realisation bias [m/s^2 ENU], None = the response's seeded
-        draw for this instance.
+        ``response_bias_enu``: the realisation bias [m/s^2 ENU], None = the response's draw for
+        this instance in a run seeded ``seed``.
 
         ``estimate``: the estimate-error model (:func:`flightmodel.estimate.estimate_params`;
         ``auto`` = none with the ideal response, the flavour's EKF otherwise); its noise key
@@ -96,7 +96,8 @@ class EmulatedVehicle:
         self._err6 = (*self.estimator.pos_err_m.tolist(), *self.estimator.vel_err_mps.tolist())
         self.params = ParamTable.for_autopilot(autopilot, self.sysid)
         self.airframe = Airframe(response=response, autopilot=autopilot,
-                                 bias_enu_mps2=response_bias_enu, bias_key=instance)
+                                 bias_enu_mps2=response_bias_enu, bias_key=instance,
+                                 bias_seed=seed)
         self.autopilot = Autopilot(autopilot, self.params, home_alt_amsl_m=home[2],
                                    timing=timing)
         self.endpoint = Endpoint(instance, self.autopilot, self.params, home, gcs_port,

@@ -18,8 +18,10 @@ from benchmarks.probe_mavsdk import ProbeClient
 from flightmodel.response import PX4_SIH_PROBE_BIAS_ENU
 from tests.test_sim_mavlink import wait_ready
 
-VEHICLE_OPTIONS: list[str] = []
-"""Extra command-line options for every probed vehicle (e.g. the estimate model's switch)."""
+VEHICLE_OPTIONS: list[str] = ["--estimate", "none", "--timing", "fast"]
+"""Extra command-line options for every probed vehicle: the probe measures the response, so the
+estimate errors are off (the figures are compared with PX4's ground truth) and the start-up is
+fast (the real timing only makes the test wait)."""
 
 _E, _N, _U = PX4_SIH_PROBE_BIAS_ENU
 CASES = {
