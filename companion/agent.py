@@ -136,7 +136,13 @@ class Agent:
         self._link = link
         self._mesh = mesh
         self.convergence = ConvergenceTracker(ConvergenceRule.from_phases(mission.phases))
-        self.landing = landing.LandingParams.from_phases(mission.phases)
+        # landing footprints kept apart by 3 sigma of two estimates more than the default margin:
+        # the autopilot's own LAND after the hand-over holds position on its (noisy) estimate
+        from companion.control.setup import relative_position_sigma_m
+
+        lp = landing.LandingParams.from_phases(mission.phases)
+        sigma = relative_position_sigma_m(mission, response, autopilot)
+        self.landing = dataclasses.replace(lp, margin_m=max(lp.margin_m, 3.0 * sigma))
         self.timeouts = PhaseTimeouts.from_mission(mission)
         self.machine = PhaseMachine(self.agent_id, self.ids, self.timeouts)
         self.supervisor = Supervisor(
@@ -579,7 +585,8 @@ class Agent:
         elif ready:
             self._events.append("descent_done")
         amax = float(self.lim.max_accel_mps2)
-        a = landing.descent_accel(v_des, vel, amax, self.landing)
+        v_obs = self._obs_v if self._obs_v is not None else vel
+        a = landing.descent_accel(v_des, v_obs, amax, self.landing) - self._bias
         return guidance.with_repulsion(np.asarray(terms.repulsive, float), a, amax)
 
     def _command(

@@ -121,13 +121,14 @@ def check_estimate_clearance(console: Console, mission: Mission, spec,
     (sqrt 2 x the worst horizontal position std of the mission's ``[vehicle] estimate`` model,
     :func:`flightmodel.estimate.expected_figures`): the companions cannot see their true
     positions better than their estimates, so such a formation can touch in truth."""
-    from flightmodel.estimate import estimate_params, expected_figures
+    from companion.control.setup import relative_position_sigma_m
+    from flightmodel.estimate import estimate_params
 
     v = mission.vehicle
     est = estimate_params(v.estimate, v.autopilot, v.response)
     if not est.enabled or spec.target_enu_m is None:
         return []
-    sigma_rel = float(np.sqrt(2.0) * np.max(expected_figures(est)["pos_std_m"][:2]))
+    sigma_rel = relative_position_sigma_m(mission)
     q = np.asarray(spec.target_enu_m, float)
     r = np.linalg.norm(q[:, None] - q[None], axis=-1)
     gap = r - np.asarray(spec.collision_distance_m, float)

@@ -46,6 +46,20 @@ class FlightSetup:
     loop: LoopModel
 
 
+def relative_position_sigma_m(mission: Any, response: str | None = None,
+                              autopilot: str | None = None) -> float:
+    """1-sigma error (m) of the relative position of two vehicles as their estimates give it:
+    sqrt 2 x the worst horizontal position std of the mission's ``[vehicle] estimate`` model
+    (:func:`flightmodel.estimate.expected_figures`); 0 for a perfect estimate."""
+    from flightmodel.estimate import estimate_params, expected_figures
+
+    v = mission.vehicle
+    est = estimate_params(v.estimate, autopilot or v.autopilot, response or v.response)
+    if not est.enabled:
+        return 0.0
+    return float(np.sqrt(2.0) * np.max(expected_figures(est)["pos_std_m"][:2]))
+
+
 def loop_model(mission: Any, response: ResponseParams, k_d: float) -> LoopModel:
     """The linearised-loop model of a mission's vehicle and command path."""
     c = mission.controller
