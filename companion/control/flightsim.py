@@ -42,7 +42,7 @@ from companion.formation.law import _batch_table, view_control_parts
 from companion.formation.safety import DEFAULT_SAFETY, SafetyParams, safe_commands_view
 from companion.formation.spec import FormationSpec, Gains
 from companion.formation.volume import cross
-from flightmodel.estimate import EstimateBatch, EstimateParams
+from flightmodel.estimate import EstimateBatch, EstimateParams, derive_seed
 from flightmodel.response import PointMassBatch, ResponseParams
 
 
@@ -114,6 +114,7 @@ def simulate_flight(
     z_min_m: float = -np.inf,
     z_max_m: float = np.inf,
     progress: Callable[[int, int], None] | None = None,
+    first_run: int = 0,
 ) -> FlightResult:
     """Simulate the flown loop from hover at ``q0_m`` (R, N, 3) (ENU m, zero velocity).
 
@@ -122,6 +123,10 @@ def simulate_flight(
     ``rule``: the convergence criterion (default :class:`ConvergenceRule`); ``z_min_m`` /
     ``z_max_m``: the safety filter's floor and ceiling; ``seed``: the vehicles' biases and
     estimate errors. ``progress(step, steps)`` is called every control step.
+    ``first_run``: the index of run 0 of this batch in a larger one: run ``first_run + r``
+    gets the biases and estimate errors of run ``first_run + r`` of one batch started at run 0
+    (per-element keys from the run index), so a batch split into chunks (e.g. over worker
+    processes) gives the result of the whole batch.
     """
     q0 = np.asarray(q0_m, dtype=float)
     R, N, _ = q0.shape
@@ -132,10 +137,16 @@ def simulate_flight(
     steps = int(round(cfg.duration_s * cfg.rate_hz))
     every = max(1, int(round(cfg.rate_hz / cfg.record_hz)))
     keep = min(R, max(0, cfg.keep_runs))
+    if first_run < 0:
+        raise ValueError(f"simulate_flight: first_run must be >= 0, got {first_run}")
     rng = np.random.default_rng(seed)
-    veh = PointMassBatch(response, (R, N), seed=int(rng.integers(2**31)))
+    # element keys = flat index in the whole batch (the batches' defaults when first_run = 0)
+    flat = np.arange(first_run * N, (first_run + R) * N, dtype=np.int64).reshape(R, N)
+    veh = PointMassBatch(response, (R, N), seed=int(rng.integers(2**31)), keys=flat)
     veh.reset(q0)
-    est = EstimateBatch(estimate, (R, N), seed=int(rng.integers(2**31)))
+    est_seed = int(rng.integers(2**31))
+    est = EstimateBatch(estimate, (R, N),
+                        keys=derive_seed(est_seed, flat.reshape(-1)).reshape(R, N))
     cs = CommandState.zeros((R, N))
     c = np.asarray(spec.collision_distance_m, float)
     iu, ju = np.triu_indices(N, 1)
