@@ -1,8 +1,30 @@
-"""`companion simulate MISSION`: the paper's double-integrator closed loop, many runs at once.
+"""`companion simulate MISSION`: the formation loop simulated over many runs at once.
 
-Runs :func:`companion.formation.batch.simulate` (vectorised over runs, RK4 with barrier step
-guarding) in chunks, prints a rich summary table and writes ``DIR/report.json``; with one run
-it also writes PNG plots (``companion.plots``).
+Two models (``--model``):
+
+* ``paper`` (default): the paper's double-integrator closed loop (below);
+* ``flight``: the deployed loop (:func:`companion.control.flightsim.simulate_flight`): the
+  companion's own command path (:func:`companion.control.setup.flight_setup`, the observer,
+  the law from each agent's view, anchor, priority saturation, safety filter with floor and
+  ceiling), zero-order hold at ``rate_hz``, one control period of neighbour delay, the
+  emulator's vehicle response (``--response``, default the mission's ``[vehicle] response``;
+  ``--autopilot`` flavour, default the mission's) and estimate-error model (``--estimate``,
+  default the mission's ``[vehicle] estimate``). Margins, collisions (true pair margin
+  r - c_ij <= 0), altitude and final errors are on the TRUTH; convergence is judged on the
+  estimates with :mod:`companion.convergence` (the companion's criterion). Runs are split into
+  chunks over ``--workers`` processes (default: both cores); every run's biases and noise come
+  from its run index, so the result does not depend on ``--chunk`` or ``--workers``. Extra
+  report fields: ``model``, ``response``, ``autopilot``, ``estimate``, ``law``, ``kappa``,
+  ``worst_damping`` / ``worst_mode_omega_radps`` (the schedule's worst mode),
+  ``min_margin_p1_m`` / ``p5`` / ``p50`` (per-run smallest true margin),
+  ``max_final_distance_error_est_m`` and median final errors (true and estimated),
+  ``min_altitude_m``, ``max_tail_amplitude_m``, ``rate_hz``, ``physics_hz``,
+  ``neighbour_delay_steps``, ``workers``, ``chunk`` and the convergence rule
+  (``distance_tolerance_m``, ``convergence_rule``, ...).
+
+The paper model: runs :func:`companion.formation.batch.simulate` (vectorised over runs, RK4
+with barrier step guarding) in chunks, prints a rich summary table and writes
+``DIR/report.json``; with one run it also writes PNG plots (``companion.plots``).
 
 Initial conditions (ENU m, zero velocity):
 * ``--runs 1``: the mission's configured ``start`` points;
@@ -47,6 +69,10 @@ DEFAULT_CHUNK = 200
 MIRROR_PERTURBATION_M = 0.01
 
 
+MODELS = ("paper", "flight")
+FLIGHT_CHUNK_MAX = 500
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``simulate`` sub-command."""
     p = subparsers.add_parser(
@@ -60,6 +86,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "a pair to r <= c_ij, 'collisions_fixed_step' those the fixed-step batch saw.",
     )
     p.add_argument("mission", help="mission file (TOML)")
+    p.add_argument("--model", default="paper", metavar="{paper,flight}",
+                   help="paper: the paper's double-integrator loop (default); flight: the "
+                   "deployed loop with the emulator's vehicle response and estimate errors")
+    p.add_argument("--response", default=None, metavar="NAME",
+                   help="--model flight: vehicle response, ideal, realistic, px4_sih or "
+                   "arducopter (default: the mission's [vehicle] response)")
+    p.add_argument("--autopilot", default=None, metavar="{px4,ardupilot}",
+                   help="--model flight: autopilot flavour (default: the mission's)")
+    p.add_argument("--estimate", default=None, metavar="NAME",
+                   help="--model flight: estimate errors, auto, none, px4_ekf2 or "
+                   "ardupilot_ekf3 (default: the mission's [vehicle] estimate)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="--model flight: worker processes (default: min(2, CPUs, chunks))")
     p.add_argument("--runs", type=int, default=1, help="number of runs (default 1)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--mirror", action="store_true",
@@ -68,14 +107,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="simulated seconds per run (default: mission.duration_s)")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder (default: a fresh folder under runs/)")
-    p.add_argument("--dt", type=float, default=0.01, help="integration step, s (default 0.01)")
+    p.add_argument("--dt", type=float, default=None,
+                   help="integration step, s (default 0.01; --model paper only)")
     p.add_argument("--half-width", type=float, default=None,
                    help="half-width of the random start cube, m (default 3 x (N/4)^(1/3))")
     p.add_argument("--saturate", action="store_true",
                    help="limit |u| to limits.max_accel_mps2 (priority saturation, repulsion "
                    "first); default: the unsaturated law, as in the paper")
-    p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK,
-                   help=f"runs simulated at once (default {DEFAULT_CHUNK})")
+    p.add_argument("--chunk", type=int, default=None,
+                   help=f"runs simulated at once (default {DEFAULT_CHUNK}; --model flight: "
+                   f"runs / workers, at most {FLIGHT_CHUNK_MAX})")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
     p.add_argument("--no-recheck", action="store_true",
                    help="skip the exact-law re-check of near-contact runs (faster; then "
@@ -87,13 +128,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _check_args(args: argparse.Namespace) -> None:
+    if args.model not in MODELS:
+        raise UserError(f"--model: unknown {args.model!r}; use --model paper or --model flight")
+    if args.model == "paper":
+        for opt in ("response", "autopilot", "estimate", "workers"):
+            if getattr(args, opt) is not None:
+                raise UserError(f"--{opt}: only with --model flight; add --model flight")
     if args.runs < 1:
         raise UserError(f"--runs: {args.runs} is not a run count; use --runs 1 or more")
     if args.duration is not None and not (0.0 < args.duration <= 3600.0):
         raise UserError(f"--duration: {args.duration:g} s is out of range; use 0 < T <= 3600")
+    if args.model == "flight":
+        for opt, given in (("dt", args.dt is not None), ("saturate", args.saturate),
+                           ("no-recheck", args.no_recheck),
+                           ("recheck-below", args.recheck_below is not None)):
+            if given:
+                raise UserError(f"--{opt}: only with --model paper (the flight model steps at "
+                                "the mission's rate_hz and always saturates); drop it")
+    if args.dt is None:
+        args.dt = 0.01
     if not (1e-4 <= args.dt <= 0.1):
         raise UserError(f"--dt: {args.dt:g} s is out of range; use 0.0001 <= dt <= 0.1")
-    if args.chunk < 1:
+    if args.chunk is not None and args.chunk < 1:
         raise UserError(f"--chunk: {args.chunk} is not a run count; use --chunk 1 or more")
     if args.recheck_below is not None and not (0.0 <= args.recheck_below <= 100.0):
         raise UserError(f"--recheck-below: {args.recheck_below:g} m is out of range; "
@@ -160,6 +216,12 @@ def handle(args: argparse.Namespace) -> int:
     from companion.formation import batch
 
     _check_args(args)
+    if args.model == "flight":
+        from companion.commands.simulate_flight import handle_flight
+
+        return handle_flight(args)
+    if args.chunk is None:
+        args.chunk = DEFAULT_CHUNK
     mission = load_mission(args.mission)
     spec = mission.formation_spec()
     gains = mission.gains()
