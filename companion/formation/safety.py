@@ -251,6 +251,11 @@ def filter_command(
         return u
     idx = np.flatnonzero(bad)
     n_b, b_b = nrm[idx], bnd[idx]
+    # a set with bound +inf on every row to project never moves a point (its Dykstra step
+    # adds 0): leave those out (the same result, fewer steps; e.g. an agent's own row)
+    live = ~np.isposinf(b_b).all(axis=0)
+    if not live.all():
+        n_b, b_b = n_b[:, live], b_b[:, live]
     x = flat[idx].copy()
     k_sets = n_b.shape[1]
     y = np.zeros((len(idx), k_sets + 1, 3))  # Dykstra increments (half-spaces, then ball)
