@@ -60,6 +60,7 @@ def fly(mission: Path, response: str, autopilot: str, out: Path, args: argparse.
     if rep.exists() and not args.refly:
         return json.loads(rep.read_text())
     out.mkdir(parents=True, exist_ok=True)
+    time.sleep(3.0)  # let the previous flight's processes release their UDP ports
     cmd = [sys.executable, "-m", "sim_bridge", "fly", str(mission), "--out", str(out),
            "--response", response, "--autopilot", autopilot, "--timing", args.timing,
            "--instance-base", str(args.instance_base),

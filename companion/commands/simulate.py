@@ -77,8 +77,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``simulate`` sub-command."""
     p = subparsers.add_parser(
         "simulate",
-        help="double-integrator simulation of a mission (many runs, report.json, plots)",
-        description="Simulate the paper's double-integrator closed loop for a mission file. "
+        help="simulate a mission over many runs: the paper's loop or the flown one "
+        "(--model flight); report.json, plots",
+        description="Simulate the paper's double-integrator closed loop for a mission file "
+        "(--model paper, the default), or the deployed loop with the emulator's vehicle "
+        "response and estimate errors (--model flight: the companion's own command path, "
+        "zero-order hold, neighbour delay; runs split over --workers processes). "
         "One run starts from the configured starts; N > 1 runs from seeded random starts; "
         "--mirror from the mirrored target plus a 1 cm perturbation. Runs that come within the "
         "barrier epsilon of contact are re-simulated with the exact (uncapped) law by an "
