@@ -9,10 +9,13 @@ For every mission file given (default: every ``configs/*.toml``), every response
   deployed loop vectorised, from the same configured starts),
 
 and prints one row per combination: verdict, convergence time (s from the start of the
-formation phase) and smallest pair margin of both, and the relative difference of the
+formation phase) and smallest true pair margin of both, and the relative difference of the
 convergence time ``|t_sim - t_fly| / t_fly`` (issue 9's target: within 30 %). The SITL margin
-is over the whole flight (take-off and landing included, on the truth); the simulator's over the
-formation phase (truth). Load averages are printed before and after.
+is given over the formation window (the simulator's span, from the truth logs) and over the
+whole flight (take-off and landing included: report.json's ``min_margin_m``). With a noisy
+response (anything but ``ideal``) one flight is one draw of the noise: the simulator runs
+``--sim-seeds`` (default 0 1 2) and the table gives the median and range of its convergence
+times. Load averages are printed before and after.
 
 Flights are kept under ``--work`` (default ``runs/bench_flight_model``): a combination whose
 ``fly/report.json`` already exists is not flown again unless ``--refly``.
@@ -34,6 +37,8 @@ import sys
 import time
 import tomllib
 from pathlib import Path
+
+import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -77,16 +82,40 @@ def fly(mission: Path, response: str, autopilot: str, out: Path, args: argparse.
     return json.loads(rep.read_text()) if rep.exists() else None
 
 
-def simulate(mission: Path, response: str, autopilot: str, out: Path) -> dict | None:
-    """One ``companion simulate --model flight --runs 1``; its report.json."""
+def simulate(mission: Path, response: str, autopilot: str, out: Path, seed: int = 0,
+             reuse: bool = True) -> dict | None:
+    """One ``companion simulate --model flight --runs 1 --seed S``; its report.json."""
+    rep = out / "report.json"
+    if reuse and rep.exists():
+        return json.loads(rep.read_text())
     out.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "companion", "simulate", str(mission), "--model", "flight",
-           "--response", response, "--autopilot", autopilot, "--runs", "1", "--no-plots",
-           "--out", str(out)]
+           "--response", response, "--autopilot", autopilot, "--runs", "1", "--seed", str(seed),
+           "--no-plots", "--out", str(out)]
     subprocess.run(cmd, cwd=REPO, env=_env(), stdout=subprocess.DEVNULL,
-                   stderr=subprocess.DEVNULL, timeout=600, check=False)
-    rep = out / "report.json"
+                   stderr=subprocess.DEVNULL, timeout=900, check=False)
     return json.loads(rep.read_text()) if rep.exists() else None
+
+
+def formation_margin(mission: Path, fly_dir: Path) -> float | None:
+    """Smallest TRUE pair margin of a flight inside its formation window (the simulator's
+    span), from the truth logs with ``sim_bridge.report`` (None without them)."""
+    sys.path.insert(0, str(REPO))
+    from companion.config import load_mission
+    from sim_bridge import report as rpt
+
+    m = load_mission(mission)
+    g = rpt.Geometry.from_spec(m.formation_spec())
+    try:
+        run = rpt.load_run(fly_dir, g, origin=m.mission.origin)
+    except (OSError, ValueError):
+        return None
+    if not run.has_truth or run.window is None or run.truth_t is None:
+        return None
+    sel = (run.truth_t >= run.window[0]) & (run.truth_t <= run.window[1])
+    if not sel.any():
+        return None
+    return float(np.min(rpt.pair_margins(run.truth_q[sel], g.collision_m)))
 
 
 def _f(v: float | None, fmt: str = "{:.1f}") -> str:
@@ -108,6 +137,11 @@ def main() -> int:
     ap.add_argument("--refly", action="store_true", help="fly again even if a report exists")
     ap.add_argument("--no-fly", action="store_true", help="only reuse existing flights")
     ap.add_argument("--markdown", action="store_true", help="print a Markdown table")
+    ap.add_argument("--sim-seeds", nargs="+", type=int, default=[0, 1, 2],
+                    help="simulate seeds (estimate noise, biases) for non-ideal responses; the "
+                    "table gives the median convergence time and the smallest margin")
+    ap.add_argument("--resim", action="store_true", help="simulate again even if a report "
+                    "exists")
     args = ap.parse_args()
     missions = args.missions or sorted((REPO / "configs").glob("*.toml"))
     load0 = _load()
@@ -118,26 +152,37 @@ def main() -> int:
         for resp in args.responses:
             for apn in args.autopilots:
                 base = args.work / f"{m.stem}-{resp}-{apn}"
-                sim = simulate(m, resp, apn, base / "sim")
+                # the ideal response has no noise: one seed; the others: --sim-seeds
+                seeds = [0] if resp == "ideal" else args.sim_seeds
+                sims = [simulate(m, resp, apn, base / ("sim" if s == 0 else f"sim-s{s}"), s,
+                                 not args.resim) for s in seeds]
                 fr = None
+                fm = None
                 if n <= args.max_agents and not (args.no_fly and
                                                  not (base / "fly" / "report.json").exists()):
                     fr = fly(m, resp, apn, base / "fly", args)
-                rows.append((m.stem, resp, apn, fr, sim))
+                    fm = formation_margin(m, base / "fly") if fr else None
+                rows.append((m.stem, resp, apn, fr, fm, [x for x in sims if x]))
     load1 = _load()
-    hdr = ("config", "response", "autopilot", "fly success", "fly t_conv s", "fly margin m",
-           "sim conv", "sim t_conv s", "sim margin m", "|dt|/t_fly")
+    hdr = ("config", "response", "autopilot", "fly success", "fly t_conv s",
+           "fly margin m (formation / flight)", "sim conv", "sim t_conv s (median [range])",
+           "sim margin m", "|t_sim - t_fly| / t_fly")
     lines = []
-    for name, resp, apn, fr, sim in rows:
+    for name, resp, apn, fr, fm, sims in rows:
         tf = fr.get("convergence_time_s") if fr else None
-        ts = sim.get("median_convergence_time_s") if sim else None
+        ts_all = [x["median_convergence_time_s"] for x in sims
+                  if x.get("median_convergence_time_s") is not None]
+        ts = float(np.median(ts_all)) if ts_all else None
         rel = abs(ts - tf) / tf if (tf and ts is not None) else None
+        rng = f" [{min(ts_all):.1f}-{max(ts_all):.1f}]" if len(ts_all) > 1 else ""
         lines.append((
             name, resp, apn,
             "-" if fr is None else ("yes" if fr.get("success") else "no"),
-            _f(tf), _f(fr.get("min_margin_m") if fr else None, "{:.3f}"),
-            "-" if sim is None else f"{sim['converged']}/{sim['runs']}",
-            _f(ts), _f(sim.get("min_margin_m") if sim else None, "{:.3f}"),
+            _f(tf),
+            "-" if fr is None else f"{_f(fm, '{:.3f}')} / {_f(fr.get('min_margin_m'), '{:.3f}')}",
+            "-" if not sims else f"{sum(x['converged'] for x in sims)}/{len(sims)}",
+            "-" if ts is None else f"{ts:.1f}{rng}",
+            "-" if not sims else f"{min(x['min_margin_m'] for x in sims):.3f}",
             "-" if rel is None else f"{100 * rel:.0f} %",
         ))
     if args.markdown:
@@ -151,7 +196,7 @@ def main() -> int:
         for r in lines:
             print("  ".join(c.ljust(w[i]) for i, c in enumerate(r)))
     print(f"\nload average (1/5/15 min) before {load0}, after {load1}")
-    for name, resp, apn, fr, _ in rows:
+    for name, resp, apn, fr, _, _ in rows:
         if fr is not None and not fr.get("success"):
             print(f"{name} {resp} {apn}: fly: {fr.get('reason')}")
     return 0
