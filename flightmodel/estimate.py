@@ -262,6 +262,14 @@ def expected_figures(p: EstimateParams) -> dict[str, np.ndarray]:
     }
 
 
+def relative_position_sigma_m(p: EstimateParams) -> float:
+    """1-sigma error (m) of the relative position of two vehicles with independent estimates
+    of model ``p``: sqrt 2 x the worst horizontal position std (0 for a perfect estimate)."""
+    if not p.enabled:
+        return 0.0
+    return float(math.sqrt(2.0) * np.max(expected_figures(p)["pos_std_m"][:2]))
+
+
 # ------------------------------------------------------------------ the batch
 
 

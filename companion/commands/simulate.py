@@ -174,8 +174,11 @@ def default_out_dir(mission: Mission, root: Path = Path("runs")) -> Path:
 
 
 def initial_positions(mission: Mission, spec, runs: int, seed: int, mirror: bool,
-                      half_width_m: float | None = None) -> tuple[np.ndarray, str]:
-    """(runs, N, 3) start positions (ENU m) and a short description of how they were made."""
+                      half_width_m: float | None = None,
+                      min_gap_m: float = 0.1) -> tuple[np.ndarray, str]:
+    """(runs, N, 3) start positions (ENU m) and a short description of how they were made.
+
+    Random starts keep every pair more than c_ij + ``min_gap_m`` apart."""
     from companion.formation import batch
 
     starts = mission.starts_enu_m()
@@ -192,10 +195,12 @@ def initial_positions(mission: Mission, spec, runs: int, seed: int, mirror: bool
         return starts[None], "configured starts"
     hw = half_width_m if half_width_m is not None else 3.0 * max(1.0, (spec.n / 4.0) ** (1 / 3))
     try:
-        q0 = batch.random_starts(spec, runs, seed=seed, half_width_m=hw, center_m=centre)
+        q0 = batch.random_starts(spec, runs, seed=seed, half_width_m=hw, center_m=centre,
+                                 min_gap_m=min_gap_m)
     except ValueError as exc:
         raise UserError(f"--half-width: {exc}; use a larger --half-width") from None
-    return q0, f"uniform random in a cube of half-width {hw:.2f} m (seed {seed})"
+    gap = f", pairs > c + {min_gap_m:.2f} m" if min_gap_m != 0.1 else ""
+    return q0, f"uniform random in a cube of half-width {hw:.2f} m (seed {seed}{gap})"
 
 
 def _concat(results: list) -> object:

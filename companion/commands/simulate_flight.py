@@ -180,8 +180,13 @@ def handle_flight(args: argparse.Namespace) -> int:
     fs = flight_setup(mission, response, autopilot)
     est = estimate_params(estimate, autopilot, response)
     duration = args.duration if args.duration is not None else mission.mission.duration_s
+    # random starts the companions can tell apart: every pair further apart than 3 sigma of
+    # the relative error of two of the vehicles' estimates (a real mission starts so)
+    from flightmodel.estimate import relative_position_sigma_m
+
+    gap = max(0.1, 3.0 * relative_position_sigma_m(est))
     q0, how = initial_positions(mission, spec, args.runs, args.seed, args.mirror,
-                                args.half_width)
+                                args.half_width, min_gap_m=gap)
     out = args.out if args.out is not None else default_out_dir(mission)
     try:
         out.mkdir(parents=True, exist_ok=True)

@@ -51,13 +51,11 @@ def relative_position_sigma_m(mission: Any, response: str | None = None,
     """1-sigma error (m) of the relative position of two vehicles as their estimates give it:
     sqrt 2 x the worst horizontal position std of the mission's ``[vehicle] estimate`` model
     (:func:`flightmodel.estimate.expected_figures`); 0 for a perfect estimate."""
-    from flightmodel.estimate import estimate_params, expected_figures
+    from flightmodel.estimate import estimate_params
+    from flightmodel.estimate import relative_position_sigma_m as sigma_of
 
     v = mission.vehicle
-    est = estimate_params(v.estimate, autopilot or v.autopilot, response or v.response)
-    if not est.enabled:
-        return 0.0
-    return float(np.sqrt(2.0) * np.max(expected_figures(est)["pos_std_m"][:2]))
+    return sigma_of(estimate_params(v.estimate, autopilot or v.autopilot, response or v.response))
 
 
 def loop_model(mission: Any, response: ResponseParams, k_d: float) -> LoopModel:
