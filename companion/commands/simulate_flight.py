@@ -173,7 +173,7 @@ def handle_flight(args: argparse.Namespace) -> int:
     veh = mission.vehicle
     response = _choice(args.response, veh.response, RESPONSES, "response")
     autopilot = _choice(args.autopilot, veh.autopilot, ("px4", "ardupilot"), "autopilot")
-    estimate = _choice(args.estimate, veh.estimate, ("auto", *ESTIMATES), "estimate")
+    estimate = _choice(args.estimate, veh.estimate, ESTIMATES, "estimate")
     if args.workers is not None and not (1 <= args.workers <= 64):
         raise UserError(f"--workers: {args.workers} is out of range; use 1 .. 64")
     spec = mission.formation_spec()
@@ -201,8 +201,17 @@ def handle_flight(args: argparse.Namespace) -> int:
     console = Console(highlight=False, stderr=False)
     if not console.is_terminal:
         console = Console(highlight=False, width=120)
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
     t0 = time.perf_counter()
-    results = run_jobs(jobs, workers)
+    with Progress(
+        TextColumn("[bold]simulate --model flight[/] {task.description}"), BarColumn(),
+        TextColumn("{task.completed}/{task.total} chunks"), TimeElapsedColumn(),
+        console=Console(stderr=True), transient=True, disable=runs * duration < 200.0,
+    ) as progress:
+        task = progress.add_task(f"{runs} run(s) x {duration:g} s on {workers} worker(s)",
+                                 total=len(jobs))
+        results = run_jobs(jobs, workers, lambda _k: progress.advance(task))
     wall = time.perf_counter() - t0
     res = merge(results)
     rule = ConvergenceRule.from_phases(mission.phases)
