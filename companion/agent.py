@@ -41,7 +41,7 @@ from companion.control import command as flown
 from companion.control.setup import flight_setup
 from companion.convergence import ConvergenceRule, ConvergenceTracker
 from companion.flightlog import FlightLog
-from companion.formation.safety import DEFAULT_SAFETY, SafetyParams, safe_command
+from companion.formation.safety import safe_command
 from companion.phases import (
     Action,
     Control,
@@ -116,10 +116,6 @@ class Agent:
         self.takeoff_rel_m = max(0.5, climb_to - self.spawn[2])
         self.motion = np.array(mission.motion.velocity_mps, dtype=float)
         self.c_row = np.asarray(self.spec.collision_distance_m)[self.index]
-        # safety filter margin: above the emergency margin, so the filter acts first
-        self.safety = SafetyParams(
-            margin_m=max(DEFAULT_SAFETY.margin_m, 2.0 * float(self.lim.collision_margin_m))
-        )
         big_r = np.asarray(self.spec.repulsion_range_m, dtype=float)[self.index]
         # obstacle range for a lost agent: its repulsion range, or the pair's desired distance
         d_row = np.asarray(self.spec.desired_distance_m, dtype=float)[self.index]
@@ -127,6 +123,9 @@ class Agent:
         self.zenoh_base_port = zenoh_base_port
         # the flown command (companion.control): gains, schedule, observer state
         self.flight = flight_setup(mission, response, autopilot)
+        # safety filter: margin above the emergency margin (the filter acts first) and the
+        # vehicle's reaction time in the braking distance (companion.control.setup)
+        self.safety = self.flight.safety
         self.cmd_state = flown.CommandState.zeros()
         self._obs_v: np.ndarray | None = None
         self._bias = np.zeros(3)

@@ -71,7 +71,7 @@ def run_job(job: FlightJob) -> Any:
         seed=job.seed, rule=ConvergenceRule.from_phases(mission.phases),
         z_min_m=float(mission.limits.geofence_min_alt_m),
         z_max_m=float(mission.limits.geofence_max_alt_m),
-        first_run=job.first_run,
+        first_run=job.first_run, safety=fs.safety,
     )
 
 

@@ -23,6 +23,7 @@ from companion.control.stability import (
     schedule,
     stiffness_matrix,
 )
+from companion.formation.safety import DEFAULT_SAFETY, SafetyParams, reaction_time_s
 from companion.formation.spec import FormationSpec, Gains
 from flightmodel.response import ResponseParams, response_params
 
@@ -44,6 +45,7 @@ class FlightSetup:
     anchor_m: np.ndarray  # (3,) ENU anchor point c*
     response: ResponseParams  # the vehicle response the schedule assumed
     loop: LoopModel
+    safety: SafetyParams  # the braking-distance filter's constants for this vehicle
 
 
 def relative_position_sigma_m(mission: Any, response: str | None = None,
@@ -117,5 +119,12 @@ def flight_setup(mission: Any, response: str | None = None,
         anchor=c.anchor,
         k_anchor=float(c.k_anchor),
     )
+    # safety filter: margin above the emergency margin (the filter acts first); the reaction
+    # time of this vehicle (lag, attitude, delay and hold, jerk limit) in its braking distance
+    safety = SafetyParams(
+        margin_m=max(DEFAULT_SAFETY.margin_m, 2.0 * float(mission.limits.collision_margin_m)),
+        reaction_s=reaction_time_s(params.lag_s, lm.delay_s + 0.5 / lm.rate_hz,
+                                   params.max_accel_mps2, resp.jerk_max_hor_mps3),
+    )
     return FlightSetup(params=params, gains=g, scale=s, kappa=kappa, stability=st,
-                       anchor_m=anchor, response=resp, loop=lm)
+                       anchor_m=anchor, response=resp, loop=lm, safety=safety)

@@ -90,6 +90,11 @@ class SafetyParams:
     gamma_per_s: CBF rate (1/s): how fast h may decay towards 0; gamma * control period << 1.
     rounds: Dykstra rounds (bound on the work per call); tolerance_mps2: early-exit change.
     alt_margin_m: clearance kept above the floor and below the ceiling (m).
+    reaction_s: how long the vehicle takes to realise a braking command (s): the autopilot's
+    lag, the attitude loop, the neighbour delay, the time its jerk limit needs to reverse the
+    acceleration (:func:`reaction_time_s`). The barrier then counts the distance covered
+    meanwhile: h = g - v reaction_s - v^2 / (2 a_b), and the bound becomes
+    v' <= (gamma h - v) / (reaction_s + v / a_b) (the same as above for reaction_s = 0).
     """
 
     margin_m: float = 0.1
@@ -98,6 +103,7 @@ class SafetyParams:
     rounds: int = 40
     tolerance_mps2: float = 1e-9
     alt_margin_m: float = 0.2
+    reaction_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 < self.brake_fraction <= 1.0:
@@ -106,6 +112,19 @@ class SafetyParams:
             raise ValueError("margin_m >= 0, gamma_per_s > 0 and rounds >= 1 are required")
         if not self.alt_margin_m >= 0.0:
             raise ValueError(f"alt_margin_m {self.alt_margin_m}: use a value >= 0")
+        if not 0.0 <= self.reaction_s <= 10.0:
+            raise ValueError(f"reaction_s {self.reaction_s}: use a value in [0, 10] s")
+
+
+def reaction_time_s(lag_s: float, delay_s: float, max_accel_mps2: float,
+                    jerk_mps3: float = math.inf) -> float:
+    """The safety filter's ``reaction_s`` for a vehicle that realises a command after a lag
+    ``lag_s`` (autopilot + attitude, s) and ``delay_s`` (transport + hold, s), and whose jerk
+    limit (m/s^3) needs max_accel / jerk to turn a full acceleration into braking."""
+    t = max(0.0, lag_s) + max(0.0, delay_s)
+    if math.isfinite(jerk_mps3) and jerk_mps3 > 0.0:
+        t += float(max_accel_mps2) / jerk_mps3
+    return t
 
 
 DEFAULT_SAFETY = SafetyParams()
@@ -141,12 +160,14 @@ def pair_constraints(
     n = np.where((r > _TINY)[..., None], x / safe_r[..., None], sign[..., None] * SEPARATION_AXIS)
     v = -np.einsum("...k,...k->...", n, w)
     a_b = params.brake_fraction * amax
+    tau = params.reaction_s
     g = r - np.where(ok, c, 0.0) - params.margin_m
     vp = np.maximum(v, 0.0)
-    h = g - vp * vp / (2.0 * a_b)
+    h = g - vp * tau - vp * vp / (2.0 * a_b)
     closing = ok & (v > 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        big_b = a_b * (params.gamma_per_s * h / np.where(closing, v, 1.0) - 1.0)
+        vc = np.where(closing, v, 1.0)
+        big_b = (params.gamma_per_s * h - vc) / (tau + vc / a_b)
     b = np.minimum(big_b, 0.5 * big_b)
     b = np.maximum(b, -amax)
     b = np.where(closing & np.isfinite(b), b, np.inf)
@@ -183,10 +204,11 @@ def altitude_constraints(
     for v, gap in ((-vz, z - zlo - params.alt_margin_m), (vz, zhi - params.alt_margin_m - z)):
         ok = np.isfinite(gap)
         vp = np.maximum(v, 0.0)
-        h = gap - vp * vp / (2.0 * a_z)
+        h = gap - vp * params.reaction_s - vp * vp / (2.0 * a_z)
         closing = ok & (v > 0.0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            big_b = a_z * (params.gamma_per_s * h / np.where(closing, v, 1.0) - 1.0)
+            vc = np.where(closing, v, 1.0)
+            big_b = (params.gamma_per_s * h - vc) / (params.reaction_s + vc / a_z)
         b = np.where(closing, np.maximum(big_b, -amax), np.inf)
         # inside the band, not closing: v' <= gamma (-v), so v never turns towards the limit
         band = np.maximum(-v, 0.0) * params.gamma_per_s
@@ -336,8 +358,8 @@ def _alt_bounds(
         if not math.isfinite(gap):
             out.append(math.inf)
         elif v > 0.0:
-            h = gap - v * v / (2.0 * a_z)
-            out.append(max(a_z * (params.gamma_per_s * h / v - 1.0), -amax))
+            h = gap - v * params.reaction_s - v * v / (2.0 * a_z)
+            out.append(max((params.gamma_per_s * h - v) / (params.reaction_s + v / a_z), -amax))
         elif gap < 0.0:
             out.append(max(-v, 0.0) * params.gamma_per_s)
         else:
@@ -379,8 +401,9 @@ def _inactive(u, i, rel_pos_m, own_vel_mps, nbr_vel_mps, c_row, amax, params, al
         v = -(n[0] * w[0] + n[1] * w[1] + n[2] * w[2])
         if not v > 0.0:
             continue
-        h = r - c - params.margin_m - v * v / (2.0 * a_b)
-        big_b = a_b * (params.gamma_per_s * h / v - 1.0)
+        tau = params.reaction_s
+        h = r - c - params.margin_m - v * tau - v * v / (2.0 * a_b)
+        big_b = (params.gamma_per_s * h - v) / (tau + v / a_b)
         b = max(min(big_b, 0.5 * big_b), -amax)
         if n[0] * ux + n[1] * uy + n[2] * uz - b > 1e-12:
             return False
