@@ -20,10 +20,17 @@ POINT_KV = 2.5  # 1/s: acceleration per m/s of speed error
 
 
 def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    if not math.isfinite(n):
-        return np.zeros(3)
-    return v * (limit / n) if n > limit else v
+    """Scale (..., 3) vectors longer than ``limit`` down to it; non-finite rows -> 0."""
+    v = np.asarray(v, float)
+    if v.ndim == 1:
+        n = float(np.linalg.norm(v))
+        if not math.isfinite(n):
+            return np.zeros(3)
+        return v * (limit / n) if n > limit else v
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    ok = np.isfinite(n)
+    scale = np.where(n > limit, limit / np.where(ok & (n > 0), n, 1.0), 1.0)
+    return np.where(ok, v * scale, 0.0)
 
 
 def point_pd_accel(
@@ -36,7 +43,8 @@ def point_pd_accel(
     kv: float = POINT_KV,
 ) -> np.ndarray:
     """Acceleration (ENU m/s^2) that flies to ``target`` at no more than ``max_speed_mps``:
-    v_des = clip(kp * (target - pos), max_speed); a = clip(kv * (v_des - vel), max_accel)."""
+    v_des = clip(kp * (target - pos), max_speed); a = clip(kv * (v_des - vel), max_accel).
+    Vectorised over leading axes ((..., 3) arrays)."""
     err = np.asarray(target_enu_m, float) - np.asarray(pos_enu_m, float)
     v_des = _clip_norm(kp * err, max_speed_mps)
     return _clip_norm(kv * (v_des - np.asarray(vel_enu_mps, float)), max_accel_mps2)

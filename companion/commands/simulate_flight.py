@@ -63,7 +63,8 @@ def run_job(job: FlightJob) -> Any:
     spec = mission.formation_spec()
     fs = flight_setup(mission, job.response, job.autopilot)
     cfg = FlightSimConfig(rate_hz=float(mission.mission.rate_hz), duration_s=job.duration_s,
-                          keep_runs=job.keep_runs)
+                          keep_runs=job.keep_runs,
+                          max_speed_mps=float(mission.limits.max_speed_mps))
     return simulate_flight(
         spec, fs.gains, fs.params, job.q0_m, fs.anchor_m,
         response_params(job.response, job.autopilot),

@@ -17,9 +17,10 @@ What ``companion run`` flies in its formation phase, per agent and control step 
    biases, and the emulator's attitude-tracking lag), integrated at ``physics_hz``.
 
 It starts where ``companion run`` starts its formation phase: every agent hovering at its
-start point, the observer warm (the go-to-start phase ran it). Every figure is computed on the
-TRUTH (margins, collisions, altitude) and on the ESTIMATES the companions see (convergence,
-judged with :mod:`companion.convergence`, the companion's and the SITL report's criterion).
+start point, the observer warm (``warmup_s`` of READY hover with the go-to-start point PD).
+Every figure is computed on the TRUTH (margins, collisions, altitude) and on the ESTIMATES the
+companions see (convergence, judged with :mod:`companion.convergence`, the companion's and
+the SITL report's criterion).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from companion.formation.law import _batch_table, view_control_parts
 from companion.formation.safety import DEFAULT_SAFETY, SafetyParams, safe_commands_view
 from companion.formation.spec import FormationSpec, Gains
 from companion.formation.volume import cross
+from companion.guidance import point_pd_accel
 from flightmodel.estimate import EstimateBatch, EstimateParams, derive_seed
 from flightmodel.response import PointMassBatch, ResponseParams
 
@@ -59,6 +61,12 @@ class FlightSimConfig:
     """rate of the recorded error series (and of the convergence judgement)"""
     keep_runs: int = 1
     """runs whose full trajectory (true and estimated positions, commands) is kept"""
+    warmup_s: float = 3.0
+    """hover at the starts before the formation phase, as ``companion run`` waits at its start
+    point (READY) with the same point PD (:func:`companion.guidance.point_pd_accel`) and the
+    observer running: the formation phase then begins with a warm bias estimate"""
+    max_speed_mps: float = 3.0
+    """the point PD's speed limit during the warm-up (the mission's limits.max_speed_mps)"""
 
 
 @dataclass
@@ -160,6 +168,17 @@ def simulate_flight(
     min_margin = np.full(R, np.inf)
     min_alt = np.full(R, np.inf)
     u = np.zeros((R, N, 3))
+    warm = int(round(max(0.0, cfg.warmup_s) * cfg.rate_hz)) if params.flight else 0
+    h = dt / sub
+    for _ in range(warm):  # READY: hold the start point, observer running
+        qe, ve = est.step(veh.p, veh.v, dt)
+        v_own, bias = observer_step(cs, qe, ve, dt, params)
+        u = point_pd_accel(q0, qe, v_own, cfg.max_speed_mps, params.max_accel_mps2) - bias
+        u = safe_commands_view(qe, qe, v_own, v_own, u, c, params.max_accel_mps2, safety,
+                               z_min_m, z_max_m)
+        sent(cs, u)
+        for _ in range(sub):
+            veh.step(u, h)
     for k in range(steps + 1):
         qe, ve = est.step(veh.p, veh.v, dt)
         if params.flight:
