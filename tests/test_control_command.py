@@ -74,14 +74,15 @@ def test_saturate_levels_keeps_first_levels_first() -> None:
 
 
 def test_observer_estimates_a_constant_bias_and_filters_noise() -> None:
-    """A vehicle whose realised acceleration is the command + 0.3 m/s^2: the observer finds
-    the bias within 15 % in 10 s, and its velocity is less noisy than the measurement."""
+    """A vehicle whose realised acceleration is the command + a steady bias: the observer
+    finds the bias within 0.05 m/s^2 in 30 s (its time constant is about 2 bias_filter_s =
+    6 s), and its velocity is less noisy than the measurement."""
     p = FlightParams(lag_s=0.02, velocity_filter_s=0.5)
     st = CommandState.zeros()
     rng = np.random.default_rng(0)
     dt, v, bias = 0.02, np.zeros(3), np.array([0.3, -0.2, 0.05])
     errs = []
-    for k in range(500):
+    for k in range(1500):
         u = np.array([0.5 * np.sin(0.5 * k * dt), 0.0, 0.0])
         st.last_u = u
         v = v + dt * (u + bias)
@@ -89,7 +90,7 @@ def test_observer_estimates_a_constant_bias_and_filters_noise() -> None:
         st.started[...] = True
         errs.append(vf - v)
     np.testing.assert_allclose(b, bias, atol=0.05)
-    assert np.std(np.array(errs[250:])) < 0.1
+    assert np.std(np.array(errs[750:])) < 0.1
 
 
 def test_formation_command_cancels_the_bias_and_keeps_damping_under_saturation() -> None:
