@@ -41,7 +41,7 @@ from companion.control import command as flown
 from companion.control.setup import flight_setup
 from companion.convergence import ConvergenceRule, ConvergenceTracker
 from companion.flightlog import FlightLog
-from companion.formation.safety import DEFAULT_SAFETY, SafetyParams, safe_command
+from companion.formation.safety import safe_command
 from companion.phases import (
     Action,
     Control,
@@ -93,6 +93,8 @@ class Agent:
         zenoh_base_port: int | None = None,
         link: Any = None,
         mesh: Any = None,
+        response: str | None = None,
+        autopilot: str | None = None,
     ) -> None:
         self.mission = mission
         self.agent_id = int(agent_id)
@@ -114,17 +116,16 @@ class Agent:
         self.takeoff_rel_m = max(0.5, climb_to - self.spawn[2])
         self.motion = np.array(mission.motion.velocity_mps, dtype=float)
         self.c_row = np.asarray(self.spec.collision_distance_m)[self.index]
-        # safety filter margin: above the emergency margin, so the filter acts first
-        self.safety = SafetyParams(
-            margin_m=max(DEFAULT_SAFETY.margin_m, 2.0 * float(self.lim.collision_margin_m))
-        )
         big_r = np.asarray(self.spec.repulsion_range_m, dtype=float)[self.index]
         # obstacle range for a lost agent: its repulsion range, or the pair's desired distance
         d_row = np.asarray(self.spec.desired_distance_m, dtype=float)[self.index]
         self.obstacle_range = np.where(np.isfinite(d_row), d_row, big_r)
         self.zenoh_base_port = zenoh_base_port
         # the flown command (companion.control): gains, schedule, observer state
-        self.flight = flight_setup(mission)
+        self.flight = flight_setup(mission, response, autopilot)
+        # safety filter: margin above the emergency margin (the filter acts first) and the
+        # vehicle's reaction time in the braking distance (companion.control.setup)
+        self.safety = self.flight.safety
         self.cmd_state = flown.CommandState.zeros()
         self._obs_v: np.ndarray | None = None
         self._bias = np.zeros(3)
@@ -134,7 +135,13 @@ class Agent:
         self._link = link
         self._mesh = mesh
         self.convergence = ConvergenceTracker(ConvergenceRule.from_phases(mission.phases))
-        self.landing = landing.LandingParams.from_phases(mission.phases)
+        # landing footprints kept apart by 3 sigma of two estimates more than the default margin:
+        # the autopilot's own LAND after the hand-over holds position on its (noisy) estimate
+        from companion.control.setup import relative_position_sigma_m
+
+        lp = landing.LandingParams.from_phases(mission.phases)
+        sigma = relative_position_sigma_m(mission, response, autopilot)
+        self.landing = dataclasses.replace(lp, margin_m=max(lp.margin_m, 3.0 * sigma))
         self.timeouts = PhaseTimeouts.from_mission(mission)
         self.machine = PhaseMachine(self.agent_id, self.ids, self.timeouts)
         self.supervisor = Supervisor(
@@ -577,7 +584,8 @@ class Agent:
         elif ready:
             self._events.append("descent_done")
         amax = float(self.lim.max_accel_mps2)
-        a = landing.descent_accel(v_des, vel, amax, self.landing)
+        v_obs = self._obs_v if self._obs_v is not None else vel
+        a = landing.descent_accel(v_des, v_obs, amax, self.landing) - self._bias
         return guidance.with_repulsion(np.asarray(terms.repulsive, float), a, amax)
 
     def _command(
@@ -691,7 +699,12 @@ def run_agent(
     mavlink_url: str | None = None,
     log_dir: str | Path = ".",
     zenoh_base_port: int | None = None,
+    response: str | None = None,
+    autopilot: str | None = None,
 ) -> int:
-    """Run one companion to the end (blocking); returns the exit status (0 = completed)."""
-    agent = Agent(mission, agent_id, mavlink_url, log_dir, zenoh_base_port)
+    """Run one companion to the end (blocking); returns the exit status (0 = completed).
+    ``response`` / ``autopilot``: the vehicle the flown command's schedule assumes (default:
+    the mission's ``[vehicle]`` fields)."""
+    agent = Agent(mission, agent_id, mavlink_url, log_dir, zenoh_base_port,
+                  response=response, autopilot=autopilot)
     return asyncio.run(agent.run())

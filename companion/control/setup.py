@@ -23,6 +23,7 @@ from companion.control.stability import (
     schedule,
     stiffness_matrix,
 )
+from companion.formation.safety import DEFAULT_SAFETY, SafetyParams, reaction_time_s
 from companion.formation.spec import FormationSpec, Gains
 from flightmodel.response import ResponseParams, response_params
 
@@ -44,6 +45,19 @@ class FlightSetup:
     anchor_m: np.ndarray  # (3,) ENU anchor point c*
     response: ResponseParams  # the vehicle response the schedule assumed
     loop: LoopModel
+    safety: SafetyParams  # the braking-distance filter's constants for this vehicle
+
+
+def relative_position_sigma_m(mission: Any, response: str | None = None,
+                              autopilot: str | None = None) -> float:
+    """1-sigma error (m) of the relative position of two vehicles as their estimates give it:
+    sqrt 2 x the worst horizontal position std of the mission's ``[vehicle] estimate`` model
+    (:func:`flightmodel.estimate.expected_figures`); 0 for a perfect estimate."""
+    from flightmodel.estimate import estimate_params
+    from flightmodel.estimate import relative_position_sigma_m as sigma_of
+
+    v = mission.vehicle
+    return sigma_of(estimate_params(v.estimate, autopilot or v.autopilot, response or v.response))
 
 
 def loop_model(mission: Any, response: ResponseParams, k_d: float) -> LoopModel:
@@ -56,7 +70,8 @@ def loop_model(mission: Any, response: ResponseParams, k_d: float) -> LoopModel:
         drag_per_s=response.drag_per_s,
         delay_s=1.0 / rate + TRANSPORT_DELAY_S,
         rate_hz=rate,
-        velocity_filter_s=float(c.velocity_filter_s) if c.law == "flight" else 1e-4,
+        # the observer's velocity follows with time constant T_v / 2 (command.observe)
+        velocity_filter_s=0.5 * float(c.velocity_filter_s) if c.law == "flight" else 1e-4,
         k_i=0.0,
         k_anchor=float(c.k_anchor) if (c.law == "flight" and c.anchor == "centroid") else 0.0,
     )
@@ -98,10 +113,18 @@ def flight_setup(mission: Any, response: str | None = None,
         velocity_filter_s=float(c.velocity_filter_s),
         position_blend_s=float(c.position_blend_s),
         bias_limit_mps2=float(c.bias_limit_mps2),
+        bias_filter_s=float(c.bias_filter_s),
         lag_s=resp.lag_s + ATTITUDE_LAG_S,
         drag_per_s=resp.drag_per_s,
         anchor=c.anchor,
         k_anchor=float(c.k_anchor),
     )
+    # safety filter: margin above the emergency margin (the filter acts first); the reaction
+    # time of this vehicle (lag, attitude, delay and hold, jerk limit) in its braking distance
+    safety = SafetyParams(
+        margin_m=max(DEFAULT_SAFETY.margin_m, 2.0 * float(mission.limits.collision_margin_m)),
+        reaction_s=reaction_time_s(params.lag_s, lm.delay_s + 0.5 / lm.rate_hz,
+                                   params.max_accel_mps2, resp.jerk_max_hor_mps3),
+    )
     return FlightSetup(params=params, gains=g, scale=s, kappa=kappa, stability=st,
-                       anchor_m=anchor, response=resp, loop=lm)
+                       anchor_m=anchor, response=resp, loop=lm, safety=safety)
