@@ -117,3 +117,23 @@ def test_lean_law_equals_the_law(gains, shape):
 def test_unknown_integrator_is_refused():
     with pytest.raises(ValueError, match="integrator"):
         simulate(tetra(0.5), Gains(), M_PLUS, duration_s=1.0, integrator="euler")
+
+
+def test_cli_integrator_option_and_report_field(tmp_path):
+    """`companion simulate --integrator rk4` runs the fixed-step integrator (report field
+    'integrator'); the option belongs to the paper model only (one-line error, exit 2)."""
+    import json
+
+    from tests.conftest import run_cli
+
+    paper = "configs/paper_tetrahedron.toml"
+    out = tmp_path / "rk4"
+    proc = run_cli("companion", "simulate", paper, "--runs", "2", "--seed", "3", "--duration",
+                   "5", "--no-recheck", "--integrator", "rk4", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((out / "report.json").read_text())["integrator"] == "rk4"
+    bad = run_cli("companion", "simulate", paper, "--model", "flight", "--integrator", "rk4",
+                  "--out", str(tmp_path / "x"))
+    lines = [ln for ln in bad.stderr.splitlines() if ln.strip()]
+    assert bad.returncode == 2 and len(lines) == 1 and "--integrator" in lines[0]
+    assert "Traceback" not in bad.stderr
