@@ -526,6 +526,9 @@ class Agent:
                     self._event("setpoint_error", f"{type(e).__name__}: {e}")
                 u = None
 
+        if u is None and self._obs_v is not None:
+            flown.sent(self.cmd_state, np.zeros(3))  # nothing of ours reached the vehicle
+
         # landing: disarm if the autopilot does not do it by itself
         if self.phase == Phase.LAND and tel is not None and tel.landed and tel.armed:
             if self._landed_since is None:
