@@ -165,7 +165,7 @@ def pair_constraints(
     vp = np.maximum(v, 0.0)
     h = g - vp * tau - vp * vp / (2.0 * a_b)
     closing = ok & (v > 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         vc = np.where(closing, v, 1.0)
         big_b = (params.gamma_per_s * h - vc) / (tau + vc / a_b)
     b = np.minimum(big_b, 0.5 * big_b)
@@ -206,7 +206,7 @@ def altitude_constraints(
         vp = np.maximum(v, 0.0)
         h = gap - vp * params.reaction_s - vp * vp / (2.0 * a_z)
         closing = ok & (v > 0.0)
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             vc = np.where(closing, v, 1.0)
             big_b = (params.gamma_per_s * h - vc) / (params.reaction_s + vc / a_z)
         b = np.where(closing, np.maximum(big_b, -amax), np.inf)
@@ -352,6 +352,7 @@ def _alt_bounds(
 ) -> tuple[float, float]:
     """Scalar :func:`altitude_constraints` (the same formulas): (b_floor, b_ceiling)."""
     vz = _fin(vz)
+    z, z_min, z_max = float(z), float(z_min), float(z_max)
     a_z = vertical_brake_mps2(amax, params)
     out = []
     for v, gap in ((-vz, z - z_min - params.alt_margin_m), (vz, z_max - params.alt_margin_m - z)):
@@ -368,6 +369,7 @@ def _alt_bounds(
 
 
 def _fin(x: float) -> float:
+    x = float(x)
     return x if math.isfinite(x) else 0.0
 
 
