@@ -67,34 +67,31 @@ def stiffness_matrix(spec: FormationSpec, gains: Gains, h_m: float = 1e-6) -> np
     agent x coordinate). Raises ValueError if the spec has no target coordinates."""
     if spec.target_enu_m is None:
         raise ValueError("the formation has no target coordinates to linearise about")
-    tgt = np.asarray(spec.target_enu_m, dtype=float)
-    n = spec.n
-    dq = np.zeros((2 * 3 * n, n, 3))
-    for k in range(3 * n):
-        dq[2 * k].flat[k] = h_m
-        dq[2 * k + 1].flat[k] = -h_m
-    q = tgt[None] + dq
-    z = np.zeros_like(q)
-    rep, res = view_control_parts(spec, gains, q, q, z, z)
-    u = (rep + res).reshape(3 * n, 2, 3 * n)
-    return ((u[:, 0] - u[:, 1]) / (2.0 * h_m)).T
+    return _jacobian(spec, gains, h_m, wrt="q")
 
 
 def damping_matrix(spec: FormationSpec, gains: Gains, h_mps: float = 1e-6) -> np.ndarray:
     """D (3N, 3N) = d u / d p of the law at the target and rest (the volume lead's damping,
     zero for the paper's law), 1/s."""
+    if gains.volume_lead_s <= 0.0:
+        return np.zeros((3 * spec.n, 3 * spec.n))
+    return _jacobian(spec, gains, h_mps, wrt="p")
+
+
+def _jacobian(spec: FormationSpec, gains: Gains, h: float, wrt: str) -> np.ndarray:
+    """Central differences of the law's u (no damping) at the target, at rest, w.r.t. every
+    position (``wrt = "q"``) or velocity (``"p"``) coordinate: (3N, 3N)."""
     tgt = np.asarray(spec.target_enu_m, dtype=float)
     n = spec.n
-    dv = np.zeros((2 * 3 * n, n, 3))
+    d = np.zeros((2 * 3 * n, n, 3))
     for k in range(3 * n):
-        dv[2 * k].flat[k] = h_mps
-        dv[2 * k + 1].flat[k] = -h_mps
-    q = np.broadcast_to(tgt, dv.shape)
-    if gains.volume_lead_s <= 0.0:
-        return np.zeros((3 * n, 3 * n))
-    rep, res = view_control_parts(spec, gains, q, q, dv, dv)
+        d[2 * k].flat[k] = h
+        d[2 * k + 1].flat[k] = -h
+    q = tgt[None] + d if wrt == "q" else np.broadcast_to(tgt, d.shape)
+    v = np.zeros_like(d) if wrt == "q" else d
+    rep, res = view_control_parts(spec, gains, q, q, v, v)
     u = (rep + res).reshape(3 * n, 2, 3 * n)
-    return ((u[:, 0] - u[:, 1]) / (2.0 * h_mps)).T
+    return ((u[:, 0] - u[:, 1]) / (2.0 * h)).T
 
 
 def loop_matrix(K: np.ndarray, m: LoopModel, D: np.ndarray | None = None) -> np.ndarray:
