@@ -302,6 +302,26 @@ def _phase_from_detail(detail: str) -> str | None:
     return None
 
 
+def json_records(text: str) -> tuple[list[dict], int]:
+    """The JSON-object lines of a JSON-lines text, and how many non-blank lines were not one
+    (malformed, truncated by a killed process, or not an object)."""
+    records: list[dict] = []
+    bad = 0
+    for line in text.splitlines():
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            bad += 1
+            continue
+        if isinstance(rec, dict):
+            records.append(rec)
+        else:
+            bad += 1
+    return records, bad
+
+
 def read_agent_log(path: Path, agent: int) -> AgentLog:
     """Parse one JSON-lines flight log; malformed or truncated lines are counted and skipped."""
     log = AgentLog(agent=agent)
@@ -311,17 +331,8 @@ def read_agent_log(path: Path, agent: int) -> AgentLog:
         text = Path(path).read_text(encoding="utf-8", errors="replace")
     except FileNotFoundError:
         return log
-    for line in text.splitlines():
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            log.bad_lines += 1
-            continue
-        if not isinstance(rec, dict):
-            log.bad_lines += 1
-            continue
+    records, log.bad_lines = json_records(text)
+    for rec in records:
         kind = rec.get("type")
         if kind == "state":
             pos = rec.get("pos")
@@ -448,17 +459,8 @@ def read_truth_log(path: Path, agent: int, origin: Any) -> TruthTrack | None:
         return None
     tr = TruthTrack(agent=agent)
     rows: list[list[float]] = []
-    for line in text.splitlines():
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            tr.bad_lines += 1
-            continue
-        if not isinstance(rec, dict):
-            tr.bad_lines += 1
-            continue
+    records, tr.bad_lines = json_records(text)
+    for rec in records:
         if rec.get("type") == "truth_start":
             home = rec.get("home")
             if isinstance(home, list) and len(home) == 3:
