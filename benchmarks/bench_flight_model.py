@@ -12,10 +12,15 @@ and prints one row per combination: verdict, convergence time (s from the start 
 formation phase) and smallest true pair margin of both, and the relative difference of the
 convergence time ``|t_sim - t_fly| / t_fly`` (issue 9's target: within 30 %). The SITL margin
 is given over the formation window (the simulator's span, from the truth logs) and over the
-whole flight (take-off and landing included: report.json's ``min_margin_m``). With a noisy
-response (anything but ``ideal``) one flight is one draw of the noise: the simulator runs
-``--sim-seeds`` (default 0 1 2) and the table gives the median and range of its convergence
-times. Load averages are printed before and after.
+whole flight (take-off and landing included: report.json's ``min_margin_m``).
+
+With a noisy response (anything but ``ideal``) one flight is one draw of the noise, and the time
+to converge (to enter a 0.3 m tolerance on estimates whose relative error is of that order) is
+spread over a factor of 3-5 between draws. So for those the benchmark compares distributions:
+``--fly-seeds`` flights (default 0 1 2: ``sim-bridge fly --seed S``) against one
+``companion simulate --runs --sim-runs --starts configured`` batch (default 40 runs from the
+mission's starts, each its own biases and estimate errors), and the relative difference is the
+one of the medians; the table also gives every flight's time and the simulator's p10-p90.
 
 Flights are kept under ``--work`` (default ``runs/bench_flight_model``): a combination whose
 ``fly/report.json`` already exists is not flown again unless ``--refly``.
@@ -58,9 +63,9 @@ def _load() -> str:
     return "/".join(f"{x:.2f}" for x in os.getloadavg())
 
 
-def fly(mission: Path, response: str, autopilot: str, out: Path, args: argparse.Namespace
-        ) -> dict | None:
-    """One ``sim-bridge fly``; its report.json (None if it wrote none)."""
+def fly(mission: Path, response: str, autopilot: str, out: Path, args: argparse.Namespace,
+        seed: int | None = None) -> dict | None:
+    """One ``sim-bridge fly`` (``--seed`` if given); its report.json (None if it wrote none)."""
     rep = out / "report.json"
     if rep.exists() and not args.refly:
         return json.loads(rep.read_text())
@@ -70,6 +75,8 @@ def fly(mission: Path, response: str, autopilot: str, out: Path, args: argparse.
            "--response", response, "--autopilot", autopilot, "--timing", args.timing,
            "--instance-base", str(args.instance_base),
            "--zenoh-base-port", str(args.zenoh_base_port), "--no-progress", "--no-plots"]
+    if seed is not None:
+        cmd += ["--seed", str(seed)]
     t0 = time.perf_counter()
     with (out / "bench.log").open("w") as log:
         try:
@@ -82,16 +89,17 @@ def fly(mission: Path, response: str, autopilot: str, out: Path, args: argparse.
     return json.loads(rep.read_text()) if rep.exists() else None
 
 
-def simulate(mission: Path, response: str, autopilot: str, out: Path, seed: int = 0,
+def simulate(mission: Path, response: str, autopilot: str, out: Path, runs: int = 1,
              reuse: bool = True) -> dict | None:
-    """One ``companion simulate --model flight --runs 1 --seed S``; its report.json."""
+    """One ``companion simulate --model flight --runs R --starts configured``; its
+    report.json (with ``convergence_times_s``: every converged run's time)."""
     rep = out / "report.json"
     if reuse and rep.exists():
         return json.loads(rep.read_text())
     out.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "companion", "simulate", str(mission), "--model", "flight",
-           "--response", response, "--autopilot", autopilot, "--runs", "1", "--seed", str(seed),
-           "--no-plots", "--out", str(out)]
+           "--response", response, "--autopilot", autopilot, "--runs", str(runs),
+           "--starts", "configured", "--no-plots", "--out", str(out)]
     subprocess.run(cmd, cwd=REPO, env=_env(), stdout=subprocess.DEVNULL,
                    stderr=subprocess.DEVNULL, timeout=900, check=False)
     return json.loads(rep.read_text()) if rep.exists() else None
@@ -137,9 +145,10 @@ def main() -> int:
     ap.add_argument("--refly", action="store_true", help="fly again even if a report exists")
     ap.add_argument("--no-fly", action="store_true", help="only reuse existing flights")
     ap.add_argument("--markdown", action="store_true", help="print a Markdown table")
-    ap.add_argument("--sim-seeds", nargs="+", type=int, default=[0, 1, 2],
-                    help="simulate seeds (estimate noise, biases) for non-ideal responses; the "
-                    "table gives the median convergence time and the smallest margin")
+    ap.add_argument("--fly-seeds", nargs="+", type=int, default=[0, 1, 2],
+                    help="noisy responses: fly once per seed (sim-bridge fly --seed)")
+    ap.add_argument("--sim-runs", type=int, default=40,
+                    help="noisy responses: simulated runs from the configured starts")
     ap.add_argument("--resim", action="store_true", help="simulate again even if a report "
                     "exists")
     args = ap.parse_args()
@@ -152,37 +161,48 @@ def main() -> int:
         for resp in args.responses:
             for apn in args.autopilots:
                 base = args.work / f"{m.stem}-{resp}-{apn}"
-                # the ideal response has no noise: one seed; the others: --sim-seeds
-                seeds = [0] if resp == "ideal" else args.sim_seeds
-                sims = [simulate(m, resp, apn, base / ("sim" if s == 0 else f"sim-s{s}"), s,
-                                 not args.resim) for s in seeds]
-                fr = None
-                fm = None
-                if n <= args.max_agents and not (args.no_fly and
-                                                 not (base / "fly" / "report.json").exists()):
-                    fr = fly(m, resp, apn, base / "fly", args)
-                    fm = formation_margin(m, base / "fly") if fr else None
-                rows.append((m.stem, resp, apn, fr, fm, [x for x in sims if x]))
+                noisy = resp != "ideal"
+                sim = simulate(m, resp, apn, base / ("sim" if not noisy else "sim-dist"),
+                               args.sim_runs if noisy else 1, not args.resim)
+                flights = []
+                if n <= args.max_agents:
+                    for s in (args.fly_seeds if noisy else [None]):
+                        d = base / ("fly" if s is None else f"fly-s{s}")
+                        if args.no_fly and not (d / "report.json").exists():
+                            continue
+                        fr = fly(m, resp, apn, d, args, s)
+                        flights.append((fr, formation_margin(m, d) if fr else None))
+                rows.append((m.stem, resp, apn, flights, sim))
     load1 = _load()
-    hdr = ("config", "response", "autopilot", "fly success", "fly t_conv s",
-           "fly margin m (formation / flight)", "sim conv", "sim t_conv s (median [range])",
-           "sim margin m", "|t_sim - t_fly| / t_fly")
+    hdr = ("config", "response", "autopilot", "fly success", "fly t_conv s (median: each)",
+           "fly margin m (formation / flight, smallest)", "sim conv",
+           "sim t_conv s (median [p10-p90])", "sim margin m (min / p50)",
+           "|t_sim - t_fly| / t_fly (medians)")
     lines = []
-    for name, resp, apn, fr, fm, sims in rows:
-        tf = fr.get("convergence_time_s") if fr else None
-        ts_all = [x["median_convergence_time_s"] for x in sims
-                  if x.get("median_convergence_time_s") is not None]
-        ts = float(np.median(ts_all)) if ts_all else None
+    for name, resp, apn, flights, sim in rows:
+        frs = [fr for fr, _ in flights if fr]
+        tfs = [fr["convergence_time_s"] for fr in frs if fr.get("convergence_time_s")]
+        tf = float(np.median(tfs)) if tfs else None
+        ts = sim.get("median_convergence_time_s") if sim else None
         rel = abs(ts - tf) / tf if (tf and ts is not None) else None
-        rng = f" [{min(ts_all):.1f}-{max(ts_all):.1f}]" if len(ts_all) > 1 else ""
+        fms = [fm for _, fm in flights if fm is not None]
+        fls = [fr.get("min_margin_m") for fr in frs if fr.get("min_margin_m") is not None]
+        each = ", ".join(_f(fr.get("convergence_time_s")) for fr in frs)
+        spread = ""
+        if sim and sim.get("p10_convergence_time_s") is not None and sim["runs"] > 1:
+            spread = (f" [{sim['p10_convergence_time_s']:.1f}-"
+                      f"{sim['p90_convergence_time_s']:.1f}]")
         lines.append((
             name, resp, apn,
-            "-" if fr is None else ("yes" if fr.get("success") else "no"),
-            _f(tf),
-            "-" if fr is None else f"{_f(fm, '{:.3f}')} / {_f(fr.get('min_margin_m'), '{:.3f}')}",
-            "-" if not sims else f"{sum(x['converged'] for x in sims)}/{len(sims)}",
-            "-" if ts is None else f"{ts:.1f}{rng}",
-            "-" if not sims else f"{min(x['min_margin_m'] for x in sims):.3f}",
+            "-" if not flights else f"{sum(bool(fr and fr.get('success')) for fr, _ in flights)}"
+            f"/{len(flights)}",
+            "-" if tf is None else (f"{tf:.1f}" + (f": {each}" if len(frs) > 1 else "")),
+            "-" if not frs else f"{_f(min(fms) if fms else None, '{:.3f}')} / "
+            f"{_f(min(fls) if fls else None, '{:.3f}')}",
+            "-" if not sim else f"{sim['converged']}/{sim['runs']}",
+            "-" if ts is None else f"{ts:.1f}{spread}",
+            "-" if not sim else (f"{sim['min_margin_m']:.3f}" + (
+                f" / {sim['min_margin_p50_m']:.3f}" if sim["runs"] > 1 else "")),
             "-" if rel is None else f"{100 * rel:.0f} %",
         ))
     if args.markdown:
@@ -196,9 +216,10 @@ def main() -> int:
         for r in lines:
             print("  ".join(c.ljust(w[i]) for i, c in enumerate(r)))
     print(f"\nload average (1/5/15 min) before {load0}, after {load1}")
-    for name, resp, apn, fr, _, _ in rows:
-        if fr is not None and not fr.get("success"):
-            print(f"{name} {resp} {apn}: fly: {fr.get('reason')}")
+    for name, resp, apn, flights, _ in rows:
+        for fr, _ in flights:
+            if fr is not None and not fr.get("success"):
+                print(f"{name} {resp} {apn}: fly: {fr.get('reason')}")
     return 0
 
 

@@ -138,3 +138,21 @@ def test_flight_model_ardupilot_realistic_batch(tmp_path: Path) -> None:
     assert r["runs"] == 20 and r["estimate"] == "ardupilot_ekf3"
     assert r["converged"] >= 18 and r["wrong_orientation"] == 0
     assert r["min_margin_p50_m"] > 0.2
+
+
+def test_configured_starts_draw_noise_per_run(tmp_path: Path) -> None:
+    """``--starts configured --runs N``: every run from the mission's starts, each with its
+    own estimate errors (the spread one `sim-bridge fly` is one draw of)."""
+    r = _flight(tmp_path / "cfg", "--response", "realistic", "--runs", "6", "--starts",
+                "configured", "--duration", "30", "--no-plots")
+    assert r["runs"] == 6 and r["start"].startswith("configured starts (x 6 runs)")
+    # one noise draw per run: the per-run figures are spread, not six copies
+    assert r["p10_convergence_time_s"] is not None
+    assert r["min_margin_p50_m"] != r["min_margin_m"]
+    ideal = _flight(tmp_path / "ideal", "--response", "ideal", "--runs", "2", "--starts",
+                    "configured", "--duration", "20", "--no-plots")
+    assert ideal["runs"] == 2 and ideal["start"].startswith("configured starts")
+    assert ideal["min_margin_p1_m"] == pytest.approx(ideal["min_margin_m"])  # no noise
+    line = one_error_line(run_cli("companion", "simulate", PAPER, "--starts", "grid",
+                                  "--out", str(tmp_path)))
+    assert "--starts" in line and "configured" in line

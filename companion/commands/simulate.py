@@ -29,8 +29,9 @@ default adaptive Dormand-Prince 5(4) with a step per run and the guarded RK4 nea
 run it also writes PNG plots (``companion.plots``).
 
 Initial conditions (ENU m, zero velocity):
-* ``--runs 1``: the mission's configured ``start`` points;
-* ``--runs N > 1``: seeded uniform random positions in a cube of half-width
+* ``--runs 1`` (or ``--starts configured``): the mission's configured ``start`` points (with
+  ``--model flight`` and ``--runs N`` each run draws its own biases and estimate errors);
+* ``--runs N > 1`` (or ``--starts random``): seeded uniform random positions in a cube of half-width
   ``--half-width`` (default 3 m x max(1, (N_agents/4)^(1/3)), the paper's S1 cube for four
   agents) centred on the configured starts' centroid, every pair > c_ij + 0.1 m apart;
 * ``--mirror``: the mirror image of the target shape (every distance right, every volume sign
@@ -109,6 +110,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--mirror", action="store_true",
                    help="start from the mirror image of the target (+ seeded 1 cm noise)")
+    p.add_argument("--starts", default="auto", metavar="{auto,configured,random}",
+                   help="where the runs start: configured = every run from the mission's "
+                   "starts (with --model flight each run draws its own biases and estimate "
+                   "errors: the spread one flight of `sim-bridge fly` is a draw from); random "
+                   "= uniform in a cube (--half-width); auto (default) = configured for "
+                   "--runs 1, random otherwise")
     p.add_argument("--duration", type=float, default=None,
                    help="simulated seconds per run (default: mission.duration_s)")
     p.add_argument("--out", type=Path, default=None,
@@ -186,14 +193,18 @@ def default_out_dir(mission: Mission, root: Path = Path("runs")) -> Path:
 
 def initial_positions(mission: Mission, spec, runs: int, seed: int, mirror: bool,
                       half_width_m: float | None = None,
-                      min_gap_m: float = 0.1) -> tuple[np.ndarray, str]:
+                      min_gap_m: float = 0.1, starts: str = "auto") -> tuple[np.ndarray, str]:
     """(runs, N, 3) start positions (ENU m) and a short description of how they were made.
 
-    Random starts keep every pair more than c_ij + ``min_gap_m`` apart."""
+    ``starts``: ``configured`` (every run from the mission's starts), ``random`` or ``auto``
+    (configured for one run, random otherwise). Random starts keep every pair more than
+    c_ij + ``min_gap_m`` apart."""
     from companion.formation import batch
 
-    starts = mission.starts_enu_m()
-    centre = starts.mean(axis=0)
+    if starts not in ("auto", "configured", "random"):
+        raise UserError(f"--starts: unknown {starts!r}; use auto, configured or random")
+    configured = mission.starts_enu_m()
+    centre = configured.mean(axis=0)
     if mirror:
         try:
             q0 = batch.mirror_start(spec, runs=runs, seed=seed,
@@ -202,8 +213,9 @@ def initial_positions(mission: Mission, spec, runs: int, seed: int, mirror: bool
             raise UserError(f"{mission.path}: formation: {exc}; --mirror needs a shape") from None
         q0 = q0 - q0.reshape(-1, 3).mean(axis=0) + centre
         return q0, f"mirror of the target + N(0, {MIRROR_PERTURBATION_M} m) (seed {seed})"
-    if runs == 1:
-        return starts[None], "configured starts"
+    if starts == "configured" or (starts == "auto" and runs == 1):
+        how = "configured starts" + (f" (x {runs} runs)" if runs > 1 else "")
+        return np.repeat(configured[None], runs, axis=0), how
     hw = half_width_m if half_width_m is not None else 3.0 * max(1.0, (spec.n / 4.0) ** (1 / 3))
     try:
         q0 = batch.random_starts(spec, runs, seed=seed, half_width_m=hw, center_m=centre,
@@ -247,7 +259,7 @@ def handle(args: argparse.Namespace) -> int:
     gains = mission.gains()
     duration = args.duration if args.duration is not None else mission.mission.duration_s
     q0, how = initial_positions(mission, spec, args.runs, args.seed, args.mirror,
-                                args.half_width)
+                                args.half_width, starts=args.starts)
     out = args.out if args.out is not None else default_out_dir(mission)
     try:
         out.mkdir(parents=True, exist_ok=True)

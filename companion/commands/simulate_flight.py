@@ -135,6 +135,7 @@ def summary(res: Any) -> dict[str, Any]:
         "wrong_orientation": int(res.wrong_orientation.sum()),
         "collisions": int((margin <= 0.0).sum()),
         "median_convergence_time_s": float(np.median(ct)) if len(ct) else None,
+        "p10_convergence_time_s": float(np.percentile(ct, 10)) if len(ct) else None,
         "p90_convergence_time_s": float(np.percentile(ct, 90)) if len(ct) else None,
         "max_convergence_time_s": float(ct.max()) if len(ct) else None,
         "max_final_distance_error_m": float(res.final_dist_err_true_m.max()),
@@ -187,7 +188,7 @@ def handle_flight(args: argparse.Namespace) -> int:
 
     gap = max(0.1, 3.0 * relative_position_sigma_m(est))
     q0, how = initial_positions(mission, spec, args.runs, args.seed, args.mirror,
-                                args.half_width, min_gap_m=gap)
+                                args.half_width, min_gap_m=gap, starts=args.starts)
     out = args.out if args.out is not None else default_out_dir(mission)
     try:
         out.mkdir(parents=True, exist_ok=True)
