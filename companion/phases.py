@@ -28,9 +28,13 @@ offboard control and streams :func:`companion.landing.descent_velocity` through 
 loop, the repulsion and the safety filter); the machine then asks for the autopilot's LAND
 (``Action.LAND``) when the agent reports ``descent_done`` (low, with a clear footprint), or on
 ``descent_fault`` (offboard lost, setpoints refused) or after ``land_descent_timeout_s``. The
-``land_timeout_s`` clock starts at that handover. Supervisor landings (``fault_land``: lost
-agent, geofence), landings from TAKEOFF or after a refused offboard start, and
-``land_mode = "direct"`` go to the autopilot's LAND at once, as before.
+``land_timeout_s`` clock starts at that handover. Supervisor landings (``fault_land``: a lost
+agent or a geofence breach held too long, a step error) descend the same way: the agent's own
+link works (a dead link is ``fault_failsafe``), and a plain LAND from a formation with agents
+stacked one above the other (a cube, a prism) puts the upper one on the lower one: SITL,
+cube8 with a falsely lost neighbour under CPU load, two agents -0.35 m apart on the ground.
+Landings from TAKEOFF or after a refused offboard start, and ``land_mode = "direct"``, go to the
+autopilot's LAND at once.
 
 FORMATION and HOLD share one clock (``duration_s`` bounds both together). HOLD falls back to
 FORMATION as soon as any agent stops reporting CONVERGED (the hold timer restarts). A peer
@@ -280,7 +284,7 @@ class PhaseMachine:
                     self._go(Phase.ABORTED, t, why + " before take-off")
                     self._pending.clear()
                 else:
-                    self._land(t, False, why, x.armed, x.in_air, descend="cmd_land" in ev)
+                    self._land(t, False, why, x.armed, x.in_air)
             ph = self.phase
             elapsed = t - self.entered_s
 

@@ -175,13 +175,17 @@ def test_descent_timeout_and_fault_fall_back_to_plain_land():
         assert s.phase == Phase.FAILSAFE  # land_timeout_s after the handover
 
 
-def test_failsafe_landings_go_straight_to_the_autopilot():
-    """Supervisor fault_land (lost agent, geofence) and a refused offboard start: the
-    autopilot's LAND at once, no descent; land_mode = "direct" likewise."""
+def test_failsafe_landings_land_the_formation_and_refused_offboard_lands_at_once():
+    """Supervisor fault_land (lost agent, geofence: the agent's own link works) lands the
+    formation with the controlled descent, as an operator land does; a refused offboard start
+    goes to the autopilot's LAND at once; land_mode = "direct" likewise."""
     m = PhaseMachine(1, (1, *PEERS), TO)
     t = _in_formation(m)
     s = m.step(_air(t + 1, events=("fault_land",), fault_reason="agent 3 lost"))
-    assert s.phase == Phase.LAND and s.actions == (Action.LAND,) and s.control == Control.NONE
+    assert s.phase == Phase.LAND and s.control == Control.LAND and s.actions == ()
+    assert m.ok is False and m.reason == "agent 3 lost"  # the mission failed
+    s = m.step(_air(t + 3, events=("descent_done",)))
+    assert s.actions == (Action.LAND,) and s.control == Control.NONE
     m = PhaseMachine(1, (1, *PEERS), TO)
     m.step(PhaseInputs(t_s=0.0))
     m.step(PhaseInputs(t_s=0.5, events=("connect_ok",)))
