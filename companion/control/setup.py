@@ -31,6 +31,9 @@ from flightmodel.response import ResponseParams, response_params
 ATTITUDE_LAG_S = 2.0 / 15.0
 #: neighbour delay assumed by the schedule: one control period plus transport, s
 TRANSPORT_DELAY_S = 0.005
+#: the safety filter's clearance beyond c_ij covers this many sigma of the relative error of
+#: two vehicles' estimates (flightmodel.estimate.relative_position_sigma_m)
+ESTIMATE_MARGIN_SIGMAS = 2.0
 
 
 @dataclass(frozen=True)
@@ -119,10 +122,14 @@ def flight_setup(mission: Any, response: str | None = None,
         anchor=c.anchor,
         k_anchor=float(c.k_anchor),
     )
-    # safety filter: margin above the emergency margin (the filter acts first); the reaction
-    # time of this vehicle (lag, attitude, delay and hold, jerk limit) in its braking distance
+    # safety filter: margin above the emergency margin (the filter acts first) and above
+    # ESTIMATE_MARGIN_SIGMAS x the relative error of two vehicles' estimates (the filter sees
+    # estimates; the truth may be that much closer); the reaction time of this vehicle (lag,
+    # attitude, delay and hold, jerk limit) in its braking distance
+    sigma = relative_position_sigma_m(mission, response, autopilot)
     safety = SafetyParams(
-        margin_m=max(DEFAULT_SAFETY.margin_m, 2.0 * float(mission.limits.collision_margin_m)),
+        margin_m=max(DEFAULT_SAFETY.margin_m, 2.0 * float(mission.limits.collision_margin_m),
+                     ESTIMATE_MARGIN_SIGMAS * sigma),
         reaction_s=reaction_time_s(params.lag_s, lm.delay_s + 0.5 / lm.rate_hz,
                                    params.max_accel_mps2, resp.jerk_max_hor_mps3),
     )
