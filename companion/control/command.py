@@ -51,6 +51,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from companion.formation.law import view_control_parts
 from companion.formation.spec import FormationSpec, Gains
 
 #: The paper's formation size: the scale at which the default gains were tuned (d = 2 m).
@@ -268,6 +269,44 @@ def formation_command(
     u, _ = saturate_levels((rep - np.asarray(bias_mps2, float), damping, drive),
                            p.max_accel_mps2)
     return u
+
+
+def view_formation_command(
+    spec: FormationSpec,
+    gains: Gains,
+    p: FlightParams,
+    q_own_m: np.ndarray,
+    q_seen_m: np.ndarray,
+    v_own_mps: np.ndarray,
+    v_seen_mps: np.ndarray,
+    bias_mps2: np.ndarray,
+    anchor_m: np.ndarray,
+    *,
+    rows: tuple[int, ...] | None = None,
+    v_ref_mps: np.ndarray | None = None,
+    extra_repulsion_mps2: np.ndarray | None = None,
+) -> np.ndarray:
+    """The formation command of every agent from ITS OWN view (..., N, 3) ENU m/s^2, before
+    the safety filter: the law's parts (:func:`companion.formation.law.view_control_parts`
+    with the flown ``gains``), plus ``extra_repulsion_mps2`` (..., N, 3) in the repulsive
+    level (e.g. lost agents' last positions), the anchor on the centroid agent i sees (the
+    others' ``q_seen_m`` with its own ``q_own_m``; none where it sees a NaN row) towards
+    ``anchor_m`` (3,) when ``p.anchor == "centroid"``, then :func:`formation_command`.
+    ``q_own_m``, ``q_seen_m``: (..., N, 3) m; ``v_own_mps``, ``v_seen_mps``: m/s, same layout
+    (``v_own_mps`` is also the damping's velocity); ``bias_mps2``: from
+    :func:`observer_step`; ``rows``: only these agents' rows are meaningful (one companion
+    computes its own row). The companion's step and the flight-model simulator call it."""
+    rep, res = view_control_parts(spec, gains, q_own_m, q_seen_m, v_own_mps, v_seen_mps,
+                                  rows=rows)
+    if extra_repulsion_mps2 is not None:
+        rep = rep + extra_repulsion_mps2
+    anc = None
+    if p.flight and p.anchor == "centroid":
+        qs = np.asarray(q_seen_m, float)
+        seen = (qs.sum(axis=-2, keepdims=True) - qs + np.asarray(q_own_m, float)) / qs.shape[-2]
+        anc = anchor_accel(seen, anchor_m, p.k_anchor)
+        anc = np.where(np.isfinite(seen).all(axis=-1, keepdims=True), anc, 0.0)
+    return formation_command(rep, res, v_own_mps, bias_mps2, anc, p, v_ref_mps)
 
 
 def reset(state: CommandState, mask: np.ndarray | None = None) -> None:

@@ -8,8 +8,8 @@ What ``companion run`` flies in its formation phase, per agent and control step 
 2. :func:`companion.control.command.observer_step` on that estimate;
 3. the others' states as it last received them: what they published (their estimate and
    observed velocity) ``delay_steps`` control steps earlier (the neighbour delay);
-4. the law from that view, :func:`companion.formation.law.view_control_parts` (the companion
-   calls it too), the anchor, :func:`companion.control.command.formation_command`;
+4. the law from that view, the anchor, the flown command:
+   :func:`companion.control.command.view_formation_command` (the companion's step calls it);
 5. the braking-distance safety filter from each agent's view
    (:func:`companion.formation.safety.safe_commands_view`, floor and ceiling included);
 6. the command held for the whole step (zero-order hold) and realised by the vehicle model
@@ -33,13 +33,12 @@ import numpy as np
 from companion.control.command import (
     CommandState,
     FlightParams,
-    anchor_accel,
-    formation_command,
     observer_step,
     sent,
+    view_formation_command,
 )
 from companion.convergence import ConvergenceRule, converged_series, volume_gradient_m2
-from companion.formation.law import _batch_table, view_control_parts
+from companion.formation.law import _batch_table
 from companion.formation.safety import DEFAULT_SAFETY, SafetyParams, safe_commands_view
 from companion.formation.spec import FormationSpec, Gains
 from companion.formation.volume import cross
@@ -160,7 +159,6 @@ def simulate_flight(
     iu, ju = np.triu_indices(N, 1)
     c_pairs = c[iu, ju]
     anchor = np.asarray(anchor_m, float)
-    centroid = params.flight and params.anchor == "centroid"
     hist: list[tuple[np.ndarray, np.ndarray]] = []
     rec_t: list[float] = []
     e_est, e_true, v_est, g_est, v_true = [], [], [], [], []
@@ -188,12 +186,9 @@ def simulate_flight(
         if not hist:  # before the formation phase: everyone has published its hover state
             hist = [(qe.copy(), np.array(v_own, float))] * (cfg.delay_steps + 1)
         qs, vs = hist[0]
-        rep, res = view_control_parts(spec, gains, qe, qs, v_own, vs)
-        anc = None
-        if centroid:
-            seen = (qs.sum(axis=1, keepdims=True) - qs + qe) / N  # each agent's own view
-            anc = anchor_accel(seen, anchor, params.k_anchor)
-        u = formation_command(rep, res, v_own, bias, anc, params)
+        # the law, the anchor on each agent's own view, the flown command: the companion's
+        # own function (companion.step calls it for its row)
+        u = view_formation_command(spec, gains, params, qe, qs, v_own, vs, bias, anchor)
         u = safe_commands_view(qe, qs, v_own, vs, u, c, params.max_accel_mps2, safety,
                                z_min_m, z_max_m)
         sent(cs, u)

@@ -83,9 +83,14 @@ class Telemetry:
 
 @runtime_checkable
 class VehicleLink(Protocol):
-    """One MAVLink vehicle, seen in the mission ENU frame. All calls bounded in time."""
+    """One MAVLink vehicle, seen in the mission ENU frame. All calls bounded in time.
+
+    The agent (:mod:`companion.agent`) uses exactly these members; every one is required
+    (``disarm``, ``events`` and ``counters`` included: a link without an event source returns
+    ``[]``, one without counters ``{}``)."""
 
     autopilot: str  # "px4" | "ardupilot" (known after connect)
+    counters: dict[str, int]  # e.g. accel_setpoints, stale_replaced (the flight log's summary)
 
     async def connect(self, timeout_s: float = 30.0) -> None:
         """Wait for the vehicle's heartbeat and start telemetry; LinkError on timeout."""
@@ -95,6 +100,9 @@ class VehicleLink(Protocol):
 
     async def arm(self) -> None:
         """Arm; LinkError with the autopilot's refusal reason."""
+
+    async def disarm(self) -> None:
+        """Disarm (accepted on the ground only); LinkError if refused."""
 
     async def takeoff(self, alt_m: float) -> None:
         """Take off to ``alt_m`` metres above home (autopilot takeoff); returns once accepted."""
