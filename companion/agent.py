@@ -39,12 +39,14 @@ import signal
 import time
 from collections.abc import Coroutine
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 from companion.convergence import ConvergenceRule, ConvergenceTracker
 from companion.flightlog import FlightLog
+from companion.mesh.messages import AgentState
+from companion.mesh.table import PeerView
 from companion.phases import Action, PhaseMachine, PhaseTimeouts
-from companion.status import Phase
+from companion.status import Health, Phase
 from companion.step import (
     AT_START_MAX_SPEED_MPS,
     DISARM_AFTER_LANDED_S,
@@ -65,9 +67,33 @@ __all__ = [
     "AT_START_MAX_SPEED_MPS",
     "DISARM_AFTER_LANDED_S",
     "Agent",
+    "AgentMesh",
     "default_mavlink_url",
     "run_agent",
 ]
+
+
+@runtime_checkable
+class AgentMesh(Protocol):
+    """What the loop uses of :class:`companion.mesh.mesh.Mesh` (times: monotonic ns)."""
+
+    counters: dict[str, int]
+
+    def table(self, now_ns: int | None = None) -> dict[int, PeerView]:
+        """The watched agents' views at ``now_ns``."""
+
+    def poll_commands(self) -> list[str]:
+        """Operator commands since the last poll (``land``, ``abort``...)."""
+
+    def next_state(self, pos_enu_m: Any, vel_enu_mps: Any, phase: Phase,
+                   health: Health) -> AgentState:
+        """This agent's next state message (ENU m, m/s)."""
+
+    def publish(self, state: AgentState) -> None:
+        """Publish this agent's state; ValueError if not encodable."""
+
+    def close(self) -> None:
+        """Release the session (idempotent)."""
 
 
 def default_mavlink_url(index: int) -> str:
@@ -78,10 +104,10 @@ def default_mavlink_url(index: int) -> str:
 class Agent:
     """One companion. ``run()`` flies the mission and returns the exit status (0 = completed).
 
-    ``link`` (a :class:`companion.vehicle.link.VehicleLink`) and ``mesh`` (a
-    :class:`companion.mesh.mesh.Mesh`) may be injected (tests); by default they are opened from
-    the mission: ``open_link(mavlink_url, origin, autopilot)`` and
-    ``Mesh(mesh_config_for(...))``.
+    ``link`` (a :class:`companion.vehicle.link.VehicleLink`) and ``mesh`` (an
+    :class:`AgentMesh`, e.g. :class:`companion.mesh.mesh.Mesh`) may be injected (tests); by
+    default they are opened from the mission: ``open_link(mavlink_url, origin, autopilot)``
+    and ``Mesh(mesh_config_for(...))``.
     """
 
     def __init__(
@@ -92,7 +118,7 @@ class Agent:
         log_dir: str | Path = ".",
         zenoh_base_port: int | None = None,
         link: VehicleLink | None = None,
-        mesh: Any = None,
+        mesh: AgentMesh | None = None,
         response: str | None = None,
         autopilot: str | None = None,
     ) -> None:
@@ -109,7 +135,7 @@ class Agent:
         self.zenoh_base_port = zenoh_base_port
         self.log = FlightLog(log_dir, self.agent_id)
         self._link: VehicleLink | None = link
-        self._mesh = mesh
+        self._mesh: AgentMesh | None = mesh
         self.timeouts = PhaseTimeouts.from_mission(mission)
         self.state = StepState(
             machine=PhaseMachine(self.agent_id, self.cfg.ids, self.timeouts),

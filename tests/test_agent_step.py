@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.agent import Agent
+from companion.agent import Agent, AgentMesh
 from companion.config import load_mission
 from companion.control.command import observer_step, view_formation_command
 from companion.flightlog import read_log
@@ -253,6 +253,15 @@ def test_the_mavsdk_link_and_the_fake_satisfy_the_link_protocol():
 
     assert isinstance(MavsdkLink("udpin://127.0.0.1:14999", (47.0, 8.0, 400.0)), VehicleLink)
     assert isinstance(FakeLink(np.zeros(3)), VehicleLink)
+    assert not isinstance(object(), VehicleLink)
+
+
+def test_the_fake_mesh_offers_what_the_loop_uses_of_the_real_one(mission):
+    from companion.mesh.mesh import Mesh
+
+    assert isinstance(FakeMesh(1, (2, 3, 4), mission), AgentMesh)
+    assert all(hasattr(Mesh, n) for n in ("table", "poll_commands", "next_state", "publish",
+                                          "close", "counters"))
 
 
 def test_phases_advance_init_to_formation_through_the_link_calls(rig):
