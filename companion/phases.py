@@ -125,7 +125,8 @@ class PhaseInputs:
     ``t_s`` is a monotonic time in seconds. ``peer_phases`` maps every OTHER agent's id to the
     phase it last published (absent = never heard); ``converged`` maps every agent id,
     including this one, to its CONVERGED health bit. ``events`` are names of things that
-    happened since the last step: ``connect_ok``, ``connect_failed``, ``healthy_failed``,
+    happened since the last step (the agent's :class:`companion.step.Event` values):
+    ``connect_ok``, ``connect_failed``, ``healthy_failed``,
     ``arm_failed``, ``takeoff_failed``, ``offboard_failed``, ``land_failed``, ``hold_done``,
     ``cmd_land``, ``cmd_abort``, ``descent_done``, ``descent_fault``, ``mission_failed`` (a
     fault doomed the mission: the outcome
