@@ -99,10 +99,10 @@ def simulate(mission: Path, response: str, autopilot: str, out: Path, seed: int 
 
 def formation_margin(mission: Path, fly_dir: Path) -> float | None:
     """Smallest TRUE pair margin of a flight inside its formation window (the simulator's
-    span), from the truth logs with ``sim_bridge.report`` (None without them)."""
+    span), from the truth logs with ``sitl.report`` (None without them)."""
     sys.path.insert(0, str(REPO))
     from companion.config import load_mission
-    from sim_bridge import report as rpt
+    from sitl import report as rpt
 
     m = load_mission(mission)
     g = rpt.Geometry.from_spec(m.formation_spec())

@@ -16,7 +16,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from companion.config import load_mission  # noqa: E402
-from sim_bridge import report as rpt  # noqa: E402
+from sitl import report as rpt  # noqa: E402
 
 
 def main(run_dir: str, mission_path: str) -> int:

@@ -375,9 +375,9 @@ class Mission(_Section):
         rigidity, realisability).
         """
         if self._spec is None:
-            spec = self._build_spec()
-            validate = _validate_fn()
+            from companion.formation.validation import validate
 
+            spec = self._build_spec()
             report = validate(spec, self.gains())
             errors = list(getattr(report, "errors", []))
             if errors:
@@ -709,31 +709,6 @@ class Mission(_Section):
                 f"{self.transport.base_port} + {n - 1} agents exceeds port 65535",
                 "use a lower base_port",
             )
-
-
-def _validate_fn():
-    """``validate(spec, gains)`` of companion.formation (validation module or spec module)."""
-    try:
-        from companion.formation.validation import validate
-    except ImportError:
-        try:
-            from companion.formation.spec import validate  # type: ignore[attr-defined,no-redef]
-        except ImportError:
-            return _unchecked_report
-    return validate
-
-
-class _UncheckedReport:
-    """Stand-in report while companion.formation has no validate(): nothing checked."""
-
-    errors: list[str] = []
-    warnings = ["formation geometry not checked (companion.formation.validate is missing)"]
-    rigid = None
-    realisable = None
-
-
-def _unchecked_report(spec: Any, gains: Any) -> _UncheckedReport:
-    return _UncheckedReport()
 
 
 # ---------------------------------------------------------------- loading

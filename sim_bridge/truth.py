@@ -12,7 +12,7 @@ it writes, at ``rate_hz`` (20 Hz by default):
   (same frame).
 
 Positions are relative to the vehicle's own home; the header's geodetic home converts them to
-any frame (``sim_bridge.report`` converts them to the mission's ENU about its origin). ``t`` is
+any frame (``sitl.report`` converts them to the mission's ENU about its origin). ``t`` is
 the wall clock, the time base of the companions' flight logs.
 """
 

@@ -236,7 +236,7 @@ def test_instance_range_is_checked(tmp_path: Path) -> None:
 def test_vehicle_homes_are_the_spawn_points_about_the_origin() -> None:
     from companion.config import load_mission
     from companion.vehicle.frames import geodetic_to_enu
-    from sim_bridge.launcher import default_timeout_s, vehicle_homes
+    from sitl.launcher import default_timeout_s, vehicle_homes
 
     m = load_mission(REPO_ROOT / "configs/paper_tetrahedron.toml")
     homes = vehicle_homes(m)

@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 
 from companion.config import load_mission
-from sim_bridge import launcher as launcher_mod
 from sim_bridge.commands.vehicle import truth_log_paths
-from sim_bridge.launcher import FlyOptions, Launcher
+from sitl import launcher as launcher_mod
+from sitl.launcher import FlyOptions, Launcher
 from tests.conftest import REPO_ROOT, cli_env, run_cli
 from tests.test_sim_estimate import wait_ready
 from tests.test_sim_mavlink import sigterm

@@ -224,7 +224,7 @@ def test_stacked_pair_formation_lands_apart_over_the_wire(spawn, tmp_path):
     from companion.config import load_mission
     from companion.flightlog import read_log
     from companion.vehicle.frames import enu_to_geodetic
-    from sim_bridge import report as rpt
+    from sitl import report as rpt
     from tests.conftest import REPO_ROOT
 
     mission_path = REPO_ROOT / STACKED

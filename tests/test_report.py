@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim_bridge.report import (
+from sitl.report import (
     Geometry,
     build_report,
     convergence,
@@ -331,7 +331,7 @@ def test_not_landed_is_a_failure(tmp_path: Path) -> None:
 
 
 def test_plots_are_written(tmp_path: Path) -> None:
-    from sim_bridge.report import plot_report
+    from sitl.report import plot_report
 
     write_synthetic_run(tmp_path, TETRA)
     paths = plot_report(load_run(tmp_path, tetra_geometry()), tmp_path, title="synthetic")
@@ -360,7 +360,7 @@ def test_report_uses_the_mission_convergence_rule(tmp_path: Path) -> None:
     assert new.converged and 2.0 < new.convergence_time_s < 10.0
     tr = ConvergenceTracker(rule)
     lengths, vols = edge_lengths(q, g.edges), signed_volumes(q, g.volumes)
-    from sim_bridge.report import volume_gradients
+    from sitl.report import volume_gradients
 
     grads = volume_gradients(q, g.volumes)
     live = [tr.update(t[k], lengths[k] - D, g.distances_m, vols[k] - ALPHA, g.volumes_m3,

@@ -9,7 +9,7 @@ import numpy as np
 import pymap3d
 import pytest
 
-from sim_bridge.report import (
+from sitl.report import (
     build_report,
     home_enu_to_mission,
     load_run,

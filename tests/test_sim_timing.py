@@ -336,7 +336,7 @@ def test_default_run_bound_covers_ardupilot_start() -> None:
     """`sim-bridge fly`'s default whole-run bound covers the default 60 s healthy timeout (a
     real ArduCopter's 41 s EKF start-up) besides the formation phases."""
     from companion.config import load_mission
-    from sim_bridge.launcher import default_timeout_s
+    from sitl.launcher import default_timeout_s
 
     m = load_mission("configs/paper_tetrahedron.toml")
     assert default_timeout_s(m) >= 41.0 + m.mission.duration_s + m.phases.hold_s
@@ -349,7 +349,7 @@ def test_fly_paper_tetrahedron_ardupilot_real_timing(tmp_path, monkeypatch) -> N
     """`sim-bridge fly` of the paper mission on ArduCopter with real timing (41 s EKF start-up,
     real take-off/landing) succeeds with the default phase timeouts (~80 s wall). Instances
     BASE..BASE+3 (the launcher's 0..39 rule is lifted for this test's private range only)."""
-    from sim_bridge import launcher
+    from sitl import launcher
 
     monkeypatch.setattr(launcher, "MAX_INSTANCE", max(launcher.MAX_INSTANCE, BASE + 9))
     res = launcher.fly(launcher.FlyOptions(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from companion.errors import UserError
+from cliutil import UserError
 from sim_bridge.commands.vehicle import (
     _int,
     add_vehicle_options,

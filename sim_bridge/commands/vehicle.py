@@ -6,7 +6,7 @@ import argparse
 import signal
 import sys
 
-from companion.errors import UserError
+from cliutil import UserError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

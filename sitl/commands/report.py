@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from companion.errors import UserError
+from cliutil import UserError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -26,7 +26,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Handler: 0 if the run in DIR was a success, 1 if not, 2 on bad input."""
-    from sim_bridge.launcher import load_for_flight, make_report, summary_lines
+    from sitl.launcher import load_for_flight, make_report, summary_lines
 
     d: Path = args.run_dir
     if not d.is_dir():

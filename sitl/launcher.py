@@ -17,7 +17,8 @@ it started, by PID (SIGTERM, bounded wait, SIGKILL), on success, failure, timeou
 SIGTERM. Children run in their own session (a terminal Ctrl-C reaches only the launcher, which
 then stops them in order) and get SIGTERM from the kernel if the launcher itself dies.
 
-The report (``report.json`` and plots, :mod:`sim_bridge.report`) is written in every case.
+The report (``report.json`` and plots, :mod:`sitl.report`) is written in every case; the live
+progress view is :mod:`sitl.progress`.
 """
 
 from __future__ import annotations
@@ -39,8 +40,9 @@ from typing import IO, Any
 
 import numpy as np
 
-from companion.errors import UserError
-from sim_bridge import report as rpt
+from cliutil import UserError
+from sitl import report as rpt
+from sitl.progress import Progress
 
 API_PORT_BASE = 14540  # the vehicle of instance I sends to 127.0.0.1:(14540 + I)
 MAX_INSTANCE = 39  # instance >= 40 would bind 14580 + I = 14540 + (I + 40)
@@ -152,13 +154,7 @@ def default_timeout_s(mission: Any) -> float:
 def vehicle_homes(mission: Any) -> list[tuple[float, float, float]]:
     """Geodetic home (lat deg, lon deg, alt m AMSL) of each agent: its spawn point (ENU m)
     about the mission origin."""
-    try:
-        from companion.vehicle.frames import enu_to_geodetic
-    except ImportError:  # pragma: no cover - frames is part of the project
-        import pymap3d
-
-        def enu_to_geodetic(p: Any, o: Any) -> tuple[float, float, float]:
-            return pymap3d.enu2geodetic(p[0], p[1], p[2], o.lat, o.lon, o.alt)
+    from companion.vehicle.frames import enu_to_geodetic
 
     o = mission.mission.origin
     return [
@@ -209,137 +205,6 @@ def boost_priority(pid: int, nice: int) -> None:
         os.setpriority(os.PRIO_PROCESS, pid, nice)
     with contextlib.suppress(OSError):
         Path(f"/proc/{pid}/autogroup").write_text(f"{nice}\n")
-
-
-def swarm_available() -> bool:
-    """Whether the emulator has the one-process-for-all-vehicles mode (`sim-bridge swarm`)."""
-    import importlib.util
-
-    return importlib.util.find_spec("sim_bridge.commands.swarm") is not None
-
-
-# --------------------------------------------------------------------------------------------
-# Live progress
-# --------------------------------------------------------------------------------------------
-
-
-class LogFollower:
-    """Follows one growing JSON-lines file; yields complete new records."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self._offset = 0
-        self._partial = b""
-
-    def read(self) -> list[dict[str, Any]]:
-        try:
-            with open(self.path, "rb") as f:
-                f.seek(self._offset)
-                data = f.read()
-        except FileNotFoundError:
-            return []
-        self._offset += len(data)
-        data = self._partial + data
-        *lines, self._partial = data.split(b"\n")
-        out = []
-        for line in lines:
-            with contextlib.suppress(ValueError):
-                rec = json.loads(line)
-                if isinstance(rec, dict):
-                    out.append(rec)
-        return out
-
-
-@dataclass
-class AgentView:
-    phase: str = "STARTING"
-    pos: np.ndarray | None = None
-    last_event: str = ""
-    t: float = 0.0
-
-
-class Progress:
-    """Latest phase and position per agent from the flight logs; formation errors from them."""
-
-    def __init__(self, run_dir: Path, geometry: rpt.Geometry) -> None:
-        self.geometry = geometry
-        self.followers = {i: LogFollower(run_dir / f"agent_{i}.jsonl") for i in geometry.ids}
-        self.views = {i: AgentView() for i in geometry.ids}
-        self.min_margin_seen: float | None = None
-        self._reported: dict[int, str] = {}
-
-    def phase_changes(self) -> list[tuple[int, str]]:
-        """(agent, new phase) for every agent whose phase changed since the last call."""
-        out = []
-        for i, v in self.views.items():
-            if v.phase != "STARTING" and self._reported.get(i) != v.phase:
-                self._reported[i] = v.phase
-                out.append((i, v.phase))
-        return out
-
-    def update(self) -> None:
-        for i, fol in self.followers.items():
-            v = self.views[i]
-            for rec in fol.read():
-                kind = rec.get("type")
-                if kind == "state":
-                    v.phase = str(rec.get("phase", v.phase)).upper()
-                    pos = rec.get("pos")
-                    if isinstance(pos, list) and len(pos) == 3:
-                        v.pos = np.asarray(pos, dtype=float)
-                    v.t = float(rec.get("t", v.t))
-                elif kind == "event":
-                    v.last_event = f"{rec.get('event', '')}: {rec.get('detail', '')}"[:60]
-                    name = rpt._phase_from_detail(str(rec.get("detail", "")))
-                    if rec.get("event") == "phase" and name:
-                        v.phase = name
-                elif kind == "summary":
-                    v.last_event = f"summary: {'ok' if rec.get('ok') else rec.get('reason')}"[:60]
-        m = self.current_margin()
-        if m is not None:
-            self.min_margin_seen = (
-                m if self.min_margin_seen is None else min(m, self.min_margin_seen)
-            )
-
-    def _q(self) -> np.ndarray | None:
-        if any(v.pos is None for v in self.views.values()):
-            return None
-        return np.stack([self.views[i].pos for i in self.geometry.ids])  # type: ignore[misc]
-
-    def worst_distance_error(self) -> float | None:
-        """max |r_ij - d_ij| (m) over the edges, from the latest positions."""
-        q = self._q()
-        if q is None or not len(self.geometry.edges):
-            return None
-        return float(
-            np.max(np.abs(rpt.edge_lengths(q, self.geometry.edges) - self.geometry.distances_m))
-        )
-
-    def current_margin(self) -> float | None:
-        """min r_ij - c_ij (m) over all pairs, from the latest positions."""
-        q = self._q()
-        return None if q is None else float(rpt.pair_margins(q, self.geometry.collision_m))
-
-    def render(self, elapsed_s: float, title: str) -> Any:
-        from rich.table import Table
-
-        werr = self.worst_distance_error()
-        marg = self.current_margin()
-        caption = (
-            f"elapsed {elapsed_s:6.1f} s | worst distance error "
-            f"{'-' if werr is None else f'{werr:.3f} m'} | smallest pair margin "
-            f"{'-' if marg is None else f'{marg:.2f} m'} (min so far "
-            f"{'-' if self.min_margin_seen is None else f'{self.min_margin_seen:.2f} m'})"
-        )
-        table = Table(title=title, caption=caption, expand=False)
-        table.add_column("agent", justify="right")
-        table.add_column("phase")
-        table.add_column("position ENU (m)")
-        table.add_column("last event")
-        for i, v in self.views.items():
-            pos = "-" if v.pos is None else " ".join(f"{x:6.2f}" for x in v.pos)
-            table.add_row(str(i), v.phase, pos, v.last_event)
-        return table
 
 
 # --------------------------------------------------------------------------------------------
@@ -421,11 +286,6 @@ class Launcher:
         py = [self.opts.python, "-m", "sim_bridge"]
         b = self.opts.instance_base
         if self.opts.vehicles_in_one_process:
-            if not swarm_available():
-                raise UserError(
-                    "--vehicles-in-one-process: this emulator has no `sim-bridge swarm` mode; "
-                    "run without the option"
-                )
             cmd = [
                 *py, "swarm", "--instance-base", str(b), "--count", str(len(self.ids)),
                 "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
@@ -702,8 +562,6 @@ def resolve_vehicle_mode(mission: Any, opts: FlyOptions) -> None:
         opts.vehicles_in_one_process = len(mission.agents) >= ONE_PROCESS_FROM_N
         if opts.vehicles_in_one_process and opts.vehicle_tick_hz is None:
             opts.vehicle_tick_hz = SWARM_TICK_HZ
-    if opts.vehicles_in_one_process and not swarm_available():
-        opts.vehicles_in_one_process = False
 
 
 def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from companion.errors import UserError
+from cliutil import UserError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from flightmodel.response import RESPONSES
-    from sim_bridge.launcher import FlyOptions, fly, summary_lines
+    from sitl.launcher import FlyOptions, fly, summary_lines
 
     if args.response is not None and args.response not in RESPONSES:
         raise UserError(f"--response: {args.response!r} unknown; use one of "
