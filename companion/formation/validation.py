@@ -260,118 +260,157 @@ def _spurious_threshold(spec: FormationSpec, gains: Gains) -> tuple[float | None
     )
 
 
-def _check_gains(gains: Gains, rep: ValidationReport) -> None:
+@dataclass
+class _Findings:
+    """The one-line errors, warnings and notes of one check, in the order it found them."""
+
+    errors: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    def add_to(self, rep: ValidationReport) -> None:
+        """Append these findings to ``rep``'s lists."""
+        rep.errors.extend(self.errors)
+        rep.warnings.extend(self.warnings)
+        rep.notes.extend(self.notes)
+
+
+def _check_gains(gains: Gains) -> _Findings:
+    """Finite, positive gains; a known volume potential; positive delta and barrier epsilon."""
+    f = _Findings()
     for name in ("k_a", "k_r", "k_v", "k_d", "huber_delta_m3", "barrier_epsilon_m"):
         v = getattr(gains, name)
         if not np.isfinite(v):
-            rep.errors.append(f"gain {name} = {v} is not finite; give a finite number")
+            f.errors.append(f"gain {name} = {v} is not finite; give a finite number")
     if gains.k_a <= 0:
-        rep.errors.append(f"gain k_a = {gains.k_a:g} must be > 0 (edge potential gain)")
+        f.errors.append(f"gain k_a = {gains.k_a:g} must be > 0 (edge potential gain)")
     if gains.k_d <= 0:
-        rep.errors.append(f"gain k_d = {gains.k_d:g} must be > 0 (damping; E13 needs it)")
+        f.errors.append(f"gain k_d = {gains.k_d:g} must be > 0 (damping; E13 needs it)")
     for name in ("k_r", "k_v"):
         if getattr(gains, name) < 0:
-            rep.errors.append(f"gain {name} = {getattr(gains, name):g} must be >= 0")
+            f.errors.append(f"gain {name} = {getattr(gains, name):g} must be >= 0")
     if gains.volume_potential not in VOLUME_POTENTIALS:
-        rep.errors.append(
+        f.errors.append(
             f"volume_potential {gains.volume_potential!r} unknown; use one of "
             + " | ".join(repr(v) for v in VOLUME_POTENTIALS)
         )
     if gains.huber_delta_m3 <= 0:
-        rep.errors.append(f"huber_delta_m3 = {gains.huber_delta_m3:g} must be > 0")
+        f.errors.append(f"huber_delta_m3 = {gains.huber_delta_m3:g} must be > 0")
     if gains.barrier_epsilon_m <= 0:
-        rep.errors.append(
+        f.errors.append(
             f"barrier_epsilon_m = {gains.barrier_epsilon_m:g} must be > 0 (the saturated "
             "barrier force is its value at r = c + eps); use e.g. 0.01"
         )
+    return f
 
 
-def validate(spec: FormationSpec, gains: Gains | None = None) -> ValidationReport:
-    """Check ``spec`` and ``gains``; return errors, warnings and notes (one line each)."""
-    gains = gains or Gains()
-    rep = ValidationReport()
+def _check_indices(spec: FormationSpec) -> _Findings:
+    """Edge and volume-tuple indices within 0..N-1 (at most one error: nothing else can be
+    checked without them)."""
+    f = _Findings()
     n = spec.n
-    _check_gains(gains, rep)
-    C = spec.collision_distance_m
     if len(spec.edges) and (spec.edges.min() < 0 or spec.edges.max() >= n):
-        rep.errors.append(f"edge index out of range 0..{n - 1}; build specs with agent ids")
-        return rep
-    if len(spec.volumes) and (spec.volumes.min() < 0 or spec.volumes.max() >= n):
-        rep.errors.append(f"volume tuple index out of range 0..{n - 1}")
-        return rep
+        f.errors.append(f"edge index out of range 0..{n - 1}; build specs with agent ids")
+    elif len(spec.volumes) and (spec.volumes.min() < 0 or spec.volumes.max() >= n):
+        f.errors.append(f"volume tuple index out of range 0..{n - 1}")
+    return f
 
-    # --- edges: d > c, d/c
+
+def _check_edges(spec: FormationSpec, gains: Gains) -> _Findings:
+    """Every edge: d_ij > c_ij (E5), d/c >= sqrt(3) (7.2), barrier epsilon below d - c."""
+    f = _Findings()
+    C = spec.collision_distance_m
     for e, (i, j) in enumerate(spec.edges):
         d, c = float(spec.distances_m[e]), float(C[i, j])
         if d <= c:
-            rep.errors.append(
+            f.errors.append(
                 f"edge {_lbl(spec, i, j)}: desired distance {d:g} m <= collision distance "
                 f"c = {c:g} m (mean of the two diameters); make d larger than {c:g} m or the "
                 "diameters smaller"
             )
         elif d < SQRT3 * c:
-            rep.warnings.append(
+            f.warnings.append(
                 f"edge {_lbl(spec, i, j)}: d/c = {d / c:.3g} < sqrt(3): a vertex crossing the "
                 f"opposite face during an orientation flip passes within {d / SQRT3 - c:.3g} m "
                 "(RECONSTRUCTION 7.2); increase d or reduce the diameters"
             )
         elif gains.barrier_epsilon_m >= d - c:
-            rep.errors.append(
+            f.errors.append(
                 f"edge {_lbl(spec, i, j)}: barrier_epsilon_m = {gains.barrier_epsilon_m:g} m "
                 f">= d - c = {d - c:g} m; use a much smaller barrier_epsilon_m"
             )
+    return f
 
-    # --- non-neighbours
-    for i, j in itertools.combinations(range(n), 2):
+
+def _check_non_neighbours(spec: FormationSpec) -> _Findings:
+    """Every pair without an edge: a repulsion range R_ij > c_ij (E8), at most their distance
+    in the target shape (A2, 7.5)."""
+    f = _Findings()
+    C = spec.collision_distance_m
+    for i, j in itertools.combinations(range(spec.n), 2):
         if spec.is_edge[i, j]:
             continue
         R, c = float(spec.repulsion_range_m[i, j]), float(C[i, j])
         if R == 0.0:
-            rep.warnings.append(
+            f.warnings.append(
                 f"pair {_lbl(spec, i, j)}: no edge and no repulsion range, so nothing keeps "
                 "them apart (RECONSTRUCTION 7.5); set a repulsion range > c"
             )
         elif R <= c:
-            rep.errors.append(
+            f.errors.append(
                 f"pair {_lbl(spec, i, j)}: repulsion range R = {R:g} m <= collision distance "
                 f"c = {c:g} m; use R > {c:g} m (at most their distance in the formation)"
             )
         elif spec.target_enu_m is not None:
             dt = float(np.linalg.norm(spec.target_enu_m[j] - spec.target_enu_m[i]))
             if R > dt * (1 + 1e-9):
-                rep.warnings.append(
+                f.warnings.append(
                     f"pair {_lbl(spec, i, j)}: repulsion range R = {R:g} m exceeds their "
                     f"distance {dt:.4g} m in the target shape, so the target is not an "
                     "equilibrium (RECONSTRUCTION 7.5); use R <= that distance"
                 )
+    return f
 
-    # --- connectivity
-    if n > 1:
+
+def _check_connectivity(spec: FormationSpec) -> _Findings:
+    """The distance graph is connected (A1)."""
+    f = _Findings()
+    if spec.n > 1:
         comps = _components(spec)
         if len(comps) > 1:
             parts = " | ".join(",".join(str(spec.ids[v]) for v in c) for c in comps)
             a, b = comps[0][0], comps[1][0]
-            rep.errors.append(
+            f.errors.append(
                 f"distance graph not connected: groups {parts} share no edge; add an edge "
                 f"between the groups, e.g. {_lbl(spec, a, b)}"
             )
+    return f
 
-    # --- triangle inequalities
+
+def _check_triangles(spec: FormationSpec) -> _Findings:
+    """Triangle inequalities of every triangle of edges (A3); an error means no shape has
+    these distances."""
+    f = _Findings()
     D = spec.desired_distance_m
-    tri_bad = False
-    for i, j, k in itertools.combinations(range(n), 3):
+    for i, j, k in itertools.combinations(range(spec.n), 3):
         if spec.is_edge[i, j] and spec.is_edge[j, k] and spec.is_edge[i, k]:
             for (a, b), m in (((i, j), k), ((i, k), j), ((j, k), i)):
                 if D[a, b] > D[a, m] + D[m, b] + 1e-9:
-                    tri_bad = True
-                    rep.errors.append(
+                    f.errors.append(
                         f"edge {_lbl(spec, a, b)}: d = {D[a, b]:g} m exceeds "
                         f"d{_lbl(spec, a, m)} + d{_lbl(spec, m, b)} = {D[a, m] + D[m, b]:g} m "
                         "(triangle inequality): no shape has these distances; fix one of them"
                     )
+    return f
 
-    # --- volume tuples: degenerate and Cayley-Menger
-    vol_bad = False
+
+def _check_volume_tuples(spec: FormationSpec) -> tuple[_Findings, list[int]]:
+    """Every volume tuple: not degenerate (|alpha*| m^3 against the regular tetrahedron on its
+    longest side), and with all six edges, |alpha*| equal to its Cayley-Menger volume.
+
+    Returns the findings (an error means a bad tuple) and the tuples lacking some edge."""
+    f = _Findings()
+    D = spec.desired_distance_m
     dmax_all = float(np.max(spec.distances_m)) if len(spec.distances_m) else 1.0
     missing_edge_tuples = []
     for s, t in enumerate(spec.volumes):
@@ -385,8 +424,7 @@ def validate(spec: FormationSpec, gains: Gains | None = None) -> ValidationRepor
             longest = max(known) if known else dmax_all
         ref = regular_tetrahedron_volume(longest)
         if abs(a) < DEGENERATE_FRACTION * ref or abs(a) < 1e-9:
-            vol_bad = True
-            rep.errors.append(
+            f.errors.append(
                 f"volume tuple {spec.tuple_label(s)}: alpha* = {a:.4g} m^3 is (nearly) zero, "
                 "a degenerate coplanar tuple that cannot fix an orientation; use 4 agents "
                 "that are not coplanar in the formation, or drop the tuple"
@@ -397,89 +435,107 @@ def validate(spec: FormationSpec, gains: Gains | None = None) -> ValidationRepor
             np.fill_diagonal(dm, 0.0)
             v2 = cayley_menger_volume_sq(dm)
             if v2 < -1e-9 * ref**2:
-                vol_bad = True
-                rep.errors.append(
+                f.errors.append(
                     f"volume tuple {spec.tuple_label(s)}: its six distances cannot form a "
                     "tetrahedron in 3-D (Cayley-Menger determinant < 0); fix those distances"
                 )
                 continue
             v = float(np.sqrt(max(v2, 0.0)))
             if abs(abs(a) - v) > 0.01 * max(v, 1e-12) + 1e-9:
-                vol_bad = True
                 sign = "+" if a > 0 else "-"
-                rep.errors.append(
+                f.errors.append(
                     f"volume tuple {spec.tuple_label(s)}: |alpha*| = {abs(a):.6g} m^3 but its "
                     f"six distances give a volume of {v:.6g} m^3 (Cayley-Menger); use "
                     f"volume_m3 = {sign}{v:.6g} or change the distances"
                 )
         else:
             missing_edge_tuples.append(s)
+    return f, missing_edge_tuples
 
-    # --- realisability (least squares), distances alone and with volumes
+
+def _check_realisable(
+    spec: FormationSpec, triangles_ok: bool, tuples_ok: bool
+) -> tuple[_Findings, bool, np.ndarray | None]:
+    """A 3-D shape (least squares) meeting the distances alone, then with the volumes.
+
+    Returns the findings, whether the constraints are realisable and the shape found (N, 3)
+    ENU m (the target shape when the spec has one; None when not searched)."""
+    f = _Findings()
     if spec.target_enu_m is not None:
-        rep.realisable = True
-        rep.realisation_enu_m = np.array(spec.target_enu_m, float)
-    elif not tri_bad and len(spec.edges):
-        x, res = _best_embedding(spec, volumes=False)
-        worst = int(np.argmax(np.abs(res)))
-        if abs(res[worst]) > REALISE_TOL * dmax_all:
-            rep.errors.append(
-                f"distances not realisable in 3-D: the best least-squares shape misses edge "
-                f"{spec.edge_label(worst)} by {abs(res[worst]):.3g} m; check the distances"
+        return f, True, np.array(spec.target_enu_m, float)
+    if not triangles_ok or not len(spec.edges):
+        return f, False, None
+    dmax_all = float(np.max(spec.distances_m))
+    x, res = _best_embedding(spec, volumes=False)
+    worst = int(np.argmax(np.abs(res)))
+    if abs(res[worst]) > REALISE_TOL * dmax_all:
+        f.errors.append(
+            f"distances not realisable in 3-D: the best least-squares shape misses edge "
+            f"{spec.edge_label(worst)} by {abs(res[worst]):.3g} m; check the distances"
+        )
+        return f, False, None
+    if len(spec.volumes) and tuples_ok:
+        xv, resv = _best_embedding(spec, volumes=True)
+        worstv = float(np.max(np.abs(resv)))
+        if worstv > REALISE_TOL * dmax_all:
+            k = int(np.argmax(np.abs(resv[len(spec.edges) :]))) if len(resv) > len(
+                spec.edges
+            ) else 0
+            f.errors.append(
+                "volume tuples contradict the distances: no 3-D shape meets them all "
+                f"(worst: tuple {spec.tuple_label(k)}); check its volume_m3 and sign"
             )
-        elif len(spec.volumes) and not vol_bad:
-            xv, resv = _best_embedding(spec, volumes=True)
-            worstv = float(np.max(np.abs(resv)))
-            if worstv > REALISE_TOL * dmax_all:
-                k = int(np.argmax(np.abs(resv[len(spec.edges) :]))) if len(resv) > len(
-                    spec.edges
-                ) else 0
-                rep.errors.append(
-                    "volume tuples contradict the distances: no 3-D shape meets them all "
-                    f"(worst: tuple {spec.tuple_label(k)}); check its volume_m3 and sign"
-                )
-            else:
-                rep.realisable = True
-                rep.realisation_enu_m = xv
-        else:
-            rep.realisable = not vol_bad
-            rep.realisation_enu_m = x
+            return f, False, None
+        return f, True, xv
+    return f, tuples_ok, x
 
-    # --- rigidity
+
+def _check_rigidity(
+    spec: FormationSpec, shape_enu_m: np.ndarray | None
+) -> tuple[_Findings, int, int]:
+    """Generic rigidity in 3-D: the rank of the rigidity matrix extended by the volume rows
+    must reach 3N-6; then infinitesimal rigidity at ``shape_enu_m`` (m), if given.
+
+    Returns the findings (an error means not rigid), the rank and the rank required."""
+    f = _Findings()
+    n = spec.n
     need = required_rank(n)
-    rep.rigidity_required = need
     rank_d = _generic_rank(spec, volumes=False)
     rank_v = _generic_rank(spec, volumes=True)
-    rep.rigidity_rank = rank_v
-    rep.rigid = rank_v >= need
-    if not rep.rigid:
+    if rank_v < need:
         hint = ""
         for i, j in itertools.combinations(range(n), 2):
             if not spec.is_edge[i, j] and _generic_rank(spec, True, (i, j)) > rank_v:
                 hint = f", e.g. {_lbl(spec, i, j)}"
                 break
-        rep.errors.append(
+        f.errors.append(
             f"constraints not rigid in 3-D: rigidity matrix rank {rank_v} < 3N-6 = {need}, so "
             f"the shape can deform at zero cost; add edges{hint}"
         )
-    elif rank_d < need:
-        rep.notes.append(
+        return f, rank_v, need
+    if rank_d < need:
+        f.notes.append(
             f"the distance graph alone is not rigid (rank {rank_d} < {need}); the volume "
             "tuples complete it, but distances plus volumes may still allow several shapes "
             "(RECONSTRUCTION 5.2)"
         )
-    if rep.rigid and rep.realisation_enu_m is not None and n >= 3:
-        rk = int(np.linalg.matrix_rank(rigidity_matrix(spec, rep.realisation_enu_m), tol=1e-8))
+    if shape_enu_m is not None and n >= 3:
+        rk = int(np.linalg.matrix_rank(rigidity_matrix(spec, shape_enu_m), tol=1e-8))
         if rk < need:
-            rep.warnings.append(
+            f.warnings.append(
                 f"the target shape is not infinitesimally rigid (rank {rk} < {need}, e.g. "
                 "coplanar or collinear agents): the formation is soft there; use a generic shape"
             )
+    return f, rank_v, need
 
-    # --- uniqueness notes
-    uniq: list[str] = []
+
+def _uniqueness_notes(spec: FormationSpec, missing_edge_tuples: list[int]) -> _Findings:
+    """Notes where more than one shape can meet the constraints (5.2, 5.3, 7.4): no volume
+    tuple, tuples lacking edges, agents in no tuple."""
+    f = _Findings()
+    n = spec.n
     if n >= 4 and len(spec.volumes) == 0:
-        uniq.append(
+        f.notes.append(
             "no volume tuple: the mirror image meets every distance, so the formation ends in "
             "either chirality (RECONSTRUCTION 7.4); add a volume tuple"
         )
@@ -488,7 +544,7 @@ def validate(spec: FormationSpec, gains: Gains | None = None) -> ValidationRepor
             _lbl(spec, u, v) for u, v in itertools.combinations(spec.volumes[s], 2)
             if not spec.is_edge[u, v]
         ]
-        uniq.append(
+        f.notes.append(
             f"volume tuple {spec.tuple_label(s)} lacks edge(s) {', '.join(miss)}: its "
             "distances and alpha* admit more than one shape (RECONSTRUCTION 5.2); add the edges"
         )
@@ -496,27 +552,70 @@ def validate(spec: FormationSpec, gains: Gains | None = None) -> ValidationRepor
         inside = set(spec.volumes.ravel().tolist())
         out = [spec.ids[i] for i in range(n) if i not in inside]
         if out:
-            uniq.append(
+            f.notes.append(
                 f"agents {', '.join(map(str, out))} are in no volume tuple, so they may settle "
                 "in a mirrored or folded position (RECONSTRUCTION 5.3); add tuples with them"
             )
-    rep.notes.extend(uniq)
-    rep.unique_shape_note = uniq[0] if uniq else None
+    return f
 
-    # --- spurious minimum
+
+def _check_spurious_minimum(
+    spec: FormationSpec, gains: Gains
+) -> tuple[_Findings, float | None]:
+    """k_v/k_a against the known spurious-minimum threshold (7.2). Returns the findings and
+    the threshold (None when unknown or when there is no volume term)."""
+    f = _Findings()
+    if not len(spec.volumes):
+        return f, None
     if gains.k_v == 0.0:
-        if len(spec.volumes):
-            rep.notes.append("k_v = 0: the volume terms are off, orientation is not controlled")
-    elif len(spec.volumes):
-        th, why = _spurious_threshold(spec, gains)
-        rep.spurious_threshold = th
-        ratio = gains.k_v / gains.k_a if gains.k_a > 0 else np.inf
-        if th is None:
-            rep.notes.append(why)
-        elif ratio < th:
-            rep.warnings.append(
-                f"k_v/k_a = {ratio:.3g} is below the spurious-minimum threshold {th:.3g} "
-                f"({why}; RECONSTRUCTION 7.2): some starts can stall in a shrunken mirrored "
-                f"tetrahedron; raise k_v above {th:.3g} * k_a"
-            )
+        f.notes.append("k_v = 0: the volume terms are off, orientation is not controlled")
+        return f, None
+    th, why = _spurious_threshold(spec, gains)
+    ratio = gains.k_v / gains.k_a if gains.k_a > 0 else np.inf
+    if th is None:
+        f.notes.append(why)
+    elif ratio < th:
+        f.warnings.append(
+            f"k_v/k_a = {ratio:.3g} is below the spurious-minimum threshold {th:.3g} "
+            f"({why}; RECONSTRUCTION 7.2): some starts can stall in a shrunken mirrored "
+            f"tetrahedron; raise k_v above {th:.3g} * k_a"
+        )
+    return f, th
+
+
+def validate(spec: FormationSpec, gains: Gains | None = None) -> ValidationReport:
+    """Check ``spec`` and ``gains``; return errors, warnings and notes (one line each).
+
+    The checks run in this order, each adding its findings: gains, indices (nothing more is
+    checked if they are out of range), edges, non-neighbours, connectivity, triangle
+    inequalities, volume tuples, realisability, rigidity, uniqueness notes, spurious minimum.
+    """
+    gains = gains or Gains()
+    rep = ValidationReport()
+    _check_gains(gains).add_to(rep)
+    indices = _check_indices(spec)
+    indices.add_to(rep)
+    if indices.errors:
+        return rep
+    _check_edges(spec, gains).add_to(rep)
+    _check_non_neighbours(spec).add_to(rep)
+    _check_connectivity(spec).add_to(rep)
+    triangles = _check_triangles(spec)
+    triangles.add_to(rep)
+    tuples, missing_edge_tuples = _check_volume_tuples(spec)
+    tuples.add_to(rep)
+    realisable, rep.realisable, rep.realisation_enu_m = _check_realisable(
+        spec, triangles_ok=not triangles.errors, tuples_ok=not tuples.errors
+    )
+    realisable.add_to(rep)
+    rigidity, rep.rigidity_rank, rep.rigidity_required = _check_rigidity(
+        spec, rep.realisation_enu_m
+    )
+    rigidity.add_to(rep)
+    rep.rigid = not rigidity.errors
+    uniqueness = _uniqueness_notes(spec, missing_edge_tuples)
+    uniqueness.add_to(rep)
+    rep.unique_shape_note = uniqueness.notes[0] if uniqueness.notes else None
+    spurious, rep.spurious_threshold = _check_spurious_minimum(spec, gains)
+    spurious.add_to(rep)
     return rep
