@@ -8,12 +8,14 @@ absolute module), imports inside functions, and ``importlib.import_module`` / ``
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
 import pytest
 
-from tests.conftest import REPO_ROOT
+from tests.conftest import REPO_ROOT, cli_env
 
 # Project packages each package may import (besides itself, the standard library and
 # third-party libraries). `sitl` sits on top; `cliutil` and `flightmodel` at the bottom.
@@ -94,6 +96,26 @@ def test_every_top_level_package_has_a_rule_and_is_packaged() -> None:
     include = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
         "packages"]["find"]["include"]
     assert {p.rstrip("*") for p in include} == set(ALLOWED)
+
+
+@pytest.mark.parametrize(
+    ("modules", "forbidden"),
+    [
+        (("sim_bridge.vehicle", "sim_bridge.commands.vehicle", "sim_bridge.commands.swarm"),
+         ("companion", "sitl")),
+        (("companion.agent", "companion.cli", "companion.commands.run"), ("sim_bridge", "sitl")),
+    ],
+)
+def test_importing_a_package_loads_none_it_may_not_import(modules: tuple[str, ...],
+                                                          forbidden: tuple[str, ...]) -> None:
+    """The same rule at run time: a fresh interpreter imports the modules; sys.modules then
+    holds nothing of the forbidden packages."""
+    code = (f"import sys\nfor m in {modules!r}: __import__(m)\n"
+            f"print(sorted(m for m in sys.modules if m.split('.')[0] in {forbidden!r}))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, env=cli_env(),
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
 
 
 def write(root: Path, rel: str, text: str) -> None:
