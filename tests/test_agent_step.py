@@ -24,7 +24,7 @@ from companion.flightlog import read_log
 from companion.formation.safety import safe_commands_view
 from companion.mesh.messages import AgentState
 from companion.mesh.table import NeighbourTable
-from companion.phases import Action
+from companion.phases import Action, Control
 from companion.status import Health, Phase
 from companion.step import Event, LogEvent, decide, observe
 from companion.supervisor import Override
@@ -368,7 +368,9 @@ def test_lost_neighbour_holds_the_position_then_lands(rig):
     np.testing.assert_allclose(st.supervisor._hold_point, hold_point)
     d = decide(cfg, st, obs_at(1.5 + 3.1))  # lost_hold_s = 3 s later: land, mission failed
     assert ("failsafe_land", f"agent {p4} lost: held 3 s", "FORMATION") in d.log_events
-    assert d.phase == Phase.LAND and Action.LAND in d.actions  # the autopilot's LAND at once
+    # the formation lands with the controlled descent (own link fine), not straight down
+    assert d.phase == Phase.LAND and d.control == Control.LAND and Action.LAND not in d.actions
+    assert d.setpoint_mps2 is not None  # the descent is commanded from this step on
     assert st.machine.ok is False and st.machine.reason == f"agent {p4} lost"
     assert rig.agent.phase == Phase.LAND
 
