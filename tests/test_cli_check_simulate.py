@@ -199,9 +199,10 @@ def test_check_warns_when_the_damping_is_thin(tmp_path: Path) -> None:
 
 
 def test_check_warns_when_the_estimate_is_too_coarse_for_the_formation(tmp_path: Path) -> None:
-    """d = 2 m with 1.5 m diameters leaves 0.5 m of clearance: below 3 sigma of two PX4 EKF2
-    estimates (about 1 m) on the realistic response, fine on the ideal (exact) one."""
-    subs = [("diameter_m = 0.5", "diameter_m = 1.5")]
+    """d = 2 m with 1.2 m diameters leaves 0.8 m of clearance: below 3 sigma of two PX4 EKF2
+    estimates (about 1 m) on the realistic response, fine on the ideal (exact) one; with 1.5 m
+    diameters (0.5 m) the safety filter's 2-sigma clearance (0.66 m) cannot even be reached."""
+    subs = [("diameter_m = 0.5", "diameter_m = 1.2")]
     ideal = run_cli("companion", "check", _variant(tmp_path, *subs))
     assert ideal.returncode == 0 and "pairs can touch in truth" not in ideal.stdout
     path = _variant(tmp_path, *subs, ('response = "ideal"', 'response = "realistic"'))
@@ -209,4 +210,10 @@ def test_check_warns_when_the_estimate_is_too_coarse_for_the_formation(tmp_path:
     out = " ".join(proc.stdout.split())
     assert proc.returncode == 0, proc.stderr
     assert "estimate px4_ekf2: relative position error ~0.33 m" in out
-    assert "smallest clearance in the target 0.50 m" in out and "pairs can touch in truth" in out
+    assert "smallest clearance in the target 0.80 m" in out and "pairs can touch in truth" in out
+    assert "cannot converge" not in out
+    path = _variant(tmp_path, ("diameter_m = 0.5", "diameter_m = 1.5"),
+                    ('response = "ideal"', 'response = "realistic"'))
+    out = " ".join(run_cli("companion", "check", path).stdout.split())
+    assert "smallest clearance in the target 0.50 m" in out
+    assert "below the 0.66 m the safety filter keeps" in out and "cannot converge" in out

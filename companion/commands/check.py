@@ -138,6 +138,17 @@ def check_estimate_clearance(console: Console, mission: Mission, spec,
     if not quiet:
         console.print(f"estimate {est.name}: relative position error ~{sigma_rel:.2f} m (1 sigma); "
                       f"smallest clearance in the target {worst:.2f} m")
+    from companion.control.setup import flight_setup
+
+    kept = flight_setup(mission).safety.margin_m
+    if worst < kept:
+        msg = (f"{mission.path}: formation: the target's smallest clearance r - c = {worst:.2f} m "
+               f"is below the {kept:.2f} m the safety filter keeps between two {est.name} "
+               f"estimates: the formation cannot converge; widen it to a clearance of at least "
+               f"{need:.2f} m or use a better estimate (RTK)")
+        if not quiet:
+            console.print(f"[yellow]warning[/]: {escape(msg)}")
+        return [msg]
     if worst >= need:
         return []
     msg = (f"{mission.path}: formation: the target's smallest clearance r - c = {worst:.2f} m is "
