@@ -1,16 +1,24 @@
-"""MAVLink endpoint of one emulated vehicle: pymavlink codec (MAVLink 2) over raw UDP sockets.
+"""MAVLink endpoint of one emulated vehicle: a sans-I/O core with the pymavlink codec (MAVLink 2).
 
-Instance i speaks as system i+1, component 1, on two links, as PX4 SITL does:
-the API link binds 127.0.0.1:14580+i and sends to 127.0.0.1:14540+i, the GCS link binds
-127.0.0.1:18570+i and sends to 127.0.0.1:<gcs_port> (14550 by default, 0 = no GCS link).
-Each link also replies to any peer that sent to it (up to :data:`MAX_PEERS`).
+:class:`Endpoint` never touches a socket or a clock: bytes come in through
+:meth:`Endpoint.receive` (with the link, the sender's peer key and the time as arguments) and
+what it sends waits in each :class:`Link`'s :attr:`Link.outbox` as ``(frame, peers)`` pairs,
+until a transport (:mod:`sim_bridge.transport`: UDP, serial) moves it to the wire, or a test
+decodes it. :meth:`Endpoint.service` is called every tick with the time and queues what is due.
+
+Instance i speaks as system i+1, component 1, on two links, as PX4 SITL does
+(:func:`default_links` and :func:`sim_bridge.transport.open_udp`): the API link binds
+127.0.0.1:14580+i and sends to 127.0.0.1:14540+i, the GCS link binds 127.0.0.1:18570+i and
+sends to 127.0.0.1:<gcs_port> (14550 by default, 0 = no GCS link). Each link also replies to
+any peer that sent to it (up to :data:`MAX_PEERS`). A link is a datagram link (UDP: each
+datagram holds whole messages) or a byte stream (serial: a message may span reads).
 
 The endpoint is thin: it decodes messages, hands commands and setpoints to the
 :class:`sim_bridge.autopilot.Autopilot`, answers with COMMAND_ACK (addressed to the sender) and
 streams telemetry at per-link rates (SET_MESSAGE_INTERVAL honoured; the ArduPilot flavour
-streams nothing but HEARTBEAT and a slow SYS_STATUS until asked). Sockets are non-blocking;
-nothing here sleeps. Malformed datagrams, unknown message ids and messages it does not handle
-are dropped and counted in :attr:`Endpoint.counters`, never raised.
+streams nothing but HEARTBEAT and a slow SYS_STATUS until asked). Nothing here blocks or
+sleeps. Malformed datagrams, unknown message ids and messages it does not handle are dropped
+and counted in :attr:`Endpoint.counters`, never raised.
 
 Real timing (the autopilot's ``timing == "real"``): SYS_STATUS health, EKF_STATUS_REPORT,
 GPS_RAW_INT and HOME_POSITION follow the estimator warm-up (:class:`sim_bridge.autopilot.Warmup`);
@@ -36,11 +44,11 @@ home's geodetic position plus that offset (pymap3d), ``relative_alt`` above home
 from __future__ import annotations
 
 import math
-import socket
 import struct
 from collections import Counter, deque
-from collections.abc import Callable
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import pymap3d
@@ -56,6 +64,7 @@ GCS_BIND_BASE = 18570
 GCS_TARGET_DEFAULT = 14550
 HOST = "127.0.0.1"
 MAX_PEERS = 8
+MAX_QUEUED = 4096  # frames a link keeps for its transport; beyond, new frames are dropped
 
 MAV_TYPE_QUADROTOR = 2
 MAV_AUTOPILOT_PX4 = 12
@@ -123,44 +132,74 @@ class Kinematics:
     throttle_pct: int = 0
 
 
-class Link:
-    """One UDP link: a bound non-blocking socket, its peers, codec and stream schedule."""
+Peer = Hashable
+"""A transport's key for one peer of a link: ``(host, port)`` for UDP, the device for serial."""
 
-    def __init__(self, name: str, bind_port: int, target_port: int | None, sysid: int,
-                 dialect, rates: dict[int, float]) -> None:
+
+@dataclass(frozen=True)
+class LinkSpec:
+    """One link of an :class:`Endpoint` as the core sees it (no socket, no port to bind).
+
+    ``peer``: where the link sends before anyone spoke to it (None: only to the peers that
+    sent to it); ``profile``: its default stream rates, "api" (PX4's onboard profile) or "gcs"
+    (PX4's normal profile); ``stream``: True for a byte stream (serial), where a message may
+    span several reads, False for datagrams (UDP), each holding whole messages."""
+
+    name: str
+    peer: Peer | None = None
+    profile: str = "api"
+    stream: bool = False
+
+
+class Outgoing(NamedTuple):
+    """One frame the core sends: the link's name, the MAVLink frame, the peers it goes to."""
+
+    link: str
+    data: bytes
+    peers: tuple[Peer, ...]
+
+
+class Link:
+    """One MAVLink link of the core: its peers, codec, stream schedule and the frames queued for
+    its transport in :attr:`outbox` (no socket: a transport drains the outbox)."""
+
+    def __init__(self, name: str, peer: Peer | None, sysid: int, dialect,
+                 rates: dict[int, float], stream: bool = False) -> None:
         self.name = name
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self.sock.bind((HOST, bind_port))
-        except OSError:
-            self.sock.close()
-            raise
-        self.sock.setblocking(False)
-        self.bind_port = bind_port
-        self.peers: list[tuple[str, int]] = [(HOST, target_port)] if target_port else []
+        self.stream = stream
+        self.peers: list[Peer] = [peer] if peer is not None else []
+        self._peers_t: tuple[Peer, ...] = tuple(self.peers)
+        self.outbox: list[tuple[bytes, tuple[Peer, ...]]] = []
+        self.dropped = 0  # frames not queued because the outbox was full
         self.tx = dialect.MAVLink(self, srcSystem=sysid, srcComponent=1)
         self.rx = dialect.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.rx.robust_parsing = True
         self.default_rates = dict(rates)
         self.interval_s: dict[int, float] = {m: 1.0 / r for m, r in rates.items() if r > 0}
         self.next_due: dict[int, float] = {}
-        self.send_errors = 0
         self.param_queue: deque[int] = deque()
 
     def write(self, buf: bytes) -> None:
-        """File-like sink of the pymavlink encoder: send ``buf`` to every peer."""
-        for addr in self.peers:
-            try:
-                self.sock.sendto(buf, addr)
-            except OSError:
-                self.send_errors += 1
+        """File-like sink of the pymavlink encoder: queue ``buf`` for every current peer."""
+        if self._peers_t:
+            if len(self.outbox) >= MAX_QUEUED:
+                self.dropped += 1
+                return
+            self.outbox.append((buf, self._peers_t))
 
-    def add_peer(self, addr: tuple[str, int]) -> None:
+    def take_outgoing(self) -> list[tuple[bytes, tuple[Peer, ...]]]:
+        """The queued ``(frame, peers)`` pairs, oldest first; the outbox is empty afterwards."""
+        out = self.outbox
+        self.outbox = []
+        return out
+
+    def add_peer(self, addr: Peer | None) -> None:
         """Remember ``addr`` as a peer (oldest learnt peer dropped beyond MAX_PEERS)."""
-        if addr not in self.peers:
+        if addr is not None and addr not in self.peers:
             if len(self.peers) >= MAX_PEERS:
                 del self.peers[1]
             self.peers.append(addr)
+            self._peers_t = tuple(self.peers)
 
     def set_rate(self, msgid: int, interval_s: float | None, now_s: float) -> None:
         """Stream ``msgid`` every ``interval_s`` seconds (None = off)."""
@@ -171,23 +210,28 @@ class Link:
             self.interval_s[msgid] = max(interval_s, 1.0 / MAX_RATE_HZ)
             self.next_due[msgid] = now_s
 
-    def close(self) -> None:
-        """Close the socket."""
-        self.sock.close()
+
+def default_links(instance: int, gcs_port: int = GCS_TARGET_DEFAULT,
+                  api_target_port: int | None = None) -> list[LinkSpec]:
+    """PX4 SITL's links of ``instance``: "api" sending to 127.0.0.1:14540+instance (or
+    ``api_target_port``) and, unless ``gcs_port`` is 0, "gcs" sending to 127.0.0.1:gcs_port."""
+    target = API_TARGET_BASE + instance if api_target_port is None else api_target_port
+    links = [LinkSpec("api", (HOST, target), "api")]
+    if gcs_port:
+        links.append(LinkSpec("gcs", (HOST, gcs_port), "gcs"))
+    return links
 
 
 class Endpoint:
-    """MAVLink face of one vehicle. Call :meth:`receive` when a socket is readable and
-    :meth:`service` every tick; :attr:`sockets` lists what to wait on."""
+    """MAVLink face of one vehicle, sans I/O. Call :meth:`receive` with the bytes a transport
+    read and :meth:`service` every tick; send what :meth:`outgoing` (or each link's
+    :meth:`Link.take_outgoing`) returns."""
 
     def __init__(self, instance: int, autopilot: ap.Autopilot, params: ParamTable,
-                 home: tuple[float, float, float], gcs_port: int = GCS_TARGET_DEFAULT,
-                 api_target_port: int | None = None, api_bind_port: int | None = None,
-                 gcs_bind_port: int | None = None) -> None:
-        """Bind the links of ``instance`` (raises OSError if a port is taken).
-
-        Ports default to PX4 SITL's (see the module docstring); the ``*_port`` arguments
-        override them (benchmarks use a private range)."""
+                 home: tuple[float, float, float],
+                 links: Sequence[LinkSpec] | None = None) -> None:
+        """The endpoint of ``instance`` (sysid instance+1) with ``links`` (default
+        :func:`default_links`: PX4 SITL's API and GCS links). Binds nothing."""
         self.instance = instance
         self.sysid = instance + 1
         self.autopilot = autopilot
@@ -206,19 +250,13 @@ class Endpoint:
         self.M = dialect
         api_rates = PX4_API_RATES if self.is_px4 else AP_RATES
         gcs_rates = PX4_GCS_RATES if self.is_px4 else AP_RATES
-        target = API_TARGET_BASE + instance if api_target_port is None else api_target_port
-        api_bind = API_BIND_BASE + instance if api_bind_port is None else api_bind_port
-        gcs_bind = GCS_BIND_BASE + instance if gcs_bind_port is None else gcs_bind_port
-        self.links: list[Link] = [Link("api", api_bind, target, self.sysid, dialect, api_rates)]
-        if gcs_port:
-            try:
-                self.links.append(Link("gcs", gcs_bind, gcs_port, self.sysid, dialect,
-                                       gcs_rates))
-            except OSError:
-                self.links[0].close()
-                raise
-        self.sockets = [lk.sock for lk in self.links]
-        self._by_fd = {lk.sock.fileno(): lk for lk in self.links}
+        profiles = {"api": api_rates, "gcs": gcs_rates}
+        specs = default_links(instance) if links is None else list(links)
+        self.links: list[Link] = [Link(sp.name, sp.peer, self.sysid, dialect,
+                                       profiles[sp.profile], sp.stream) for sp in specs]
+        self._by_name = {lk.name: lk for lk in self.links}
+        if len(self._by_name) != len(self.links):
+            raise ValueError(f"link names must be unique: {[sp.name for sp in specs]}")
         self.counters: Counter[str] = Counter()
         self.unhandled_types: Counter[str] = Counter()
         self._next_heartbeat = 0.0
@@ -230,14 +268,14 @@ class Endpoint:
         self._now = 0.0
 
     # ------------------------------------------------------------------ plumbing
-    def close(self) -> None:
-        """Close every socket (idempotent)."""
-        for lk in self.links:
-            lk.close()
+    def link(self, name: str) -> Link:
+        """The link called ``name`` (KeyError if none)."""
+        return self._by_name[name]
 
-    def link_for(self, sock: socket.socket) -> Link:
-        """The link owning ``sock``."""
-        return self._by_fd[sock.fileno()]
+    def outgoing(self) -> list[Outgoing]:
+        """Every queued frame of every link (link order, then oldest first); empties them."""
+        return [Outgoing(lk.name, buf, peers) for lk in self.links
+                for buf, peers in lk.take_outgoing()]
 
     def _t_ms(self) -> int:
         return int((self._now - (self._boot_s or 0.0)) * 1000.0) & 0xFFFFFFFF
@@ -261,26 +299,17 @@ class Endpoint:
         return geo
 
     # ------------------------------------------------------------------ receive
-    def receive(self, sock: socket.socket, now_s: float) -> int:
-        """Read every pending datagram on ``sock`` and handle it; returns datagrams read."""
-        lk = self.link_for(sock)
+    def receive(self, link: Link | str, data: bytes, peer: Peer | None, now_s: float) -> None:
+        """Handle ``data`` read on ``link`` (a Link or its name) at ``now_s`` [s], sent by
+        ``peer`` (None: unknown, e.g. serial). On a datagram link ``data`` is one datagram;
+        on a stream link any chunk of the stream. Replies go to the link's outbox."""
+        lk = self._by_name[link] if isinstance(link, str) else link
         self._now = now_s
         if self._boot_s is None:
             self._boot_s = now_s
-        n = 0
-        while n < 256:
-            try:
-                data, addr = sock.recvfrom(4096)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                self.counters["recv_errors"] += 1
-                break
-            n += 1
-            self.counters["datagrams"] += 1
-            lk.add_peer(addr)
-            self._handle_datagram(lk, data)
-        return n
+        self.counters["stream_reads" if lk.stream else "datagrams"] += 1
+        lk.add_peer(peer)
+        self._handle_datagram(lk, data)
 
     def _handle_datagram(self, lk: Link, data: bytes) -> None:
         rx = lk.rx
@@ -289,11 +318,11 @@ class Endpoint:
         except Exception:  # noqa: BLE001 - any decoder failure is a malformed datagram
             msgs = []
             self.counters["malformed"] += 1
-        if rx.buf_len() > 0:  # a datagram holds whole messages: leftovers are garbage
-            self.counters["malformed"] += 1
-            rx.buf = bytearray()
-            rx.buf_index = 0
-            rx.expected_length = 8
+            if lk.stream:  # resynchronise on what comes next
+                _reset_parser(rx)
+        if rx.buf_len() > 0 and not lk.stream:  # a datagram holds whole messages:
+            self.counters["malformed"] += 1  # leftovers are garbage
+            _reset_parser(rx)
         for msg in msgs:
             try:
                 self._handle(lk, msg)
@@ -695,6 +724,13 @@ class Endpoint:
                 tx.raw_imu_send(int(self._now * 1e6), *mg, *mr, *mgs)
             else:
                 tx.scaled_imu_send(self._t_ms(), *mg, *mr, *mgs)
+
+
+def _reset_parser(rx) -> None:
+    """Drop whatever the pymavlink parser ``rx`` holds of an incomplete message."""
+    rx.buf = bytearray()
+    rx.buf_index = 0
+    rx.expected_length = 8
 
 
 def _fin(x: float, default: float = 0.0) -> float:

@@ -6,9 +6,11 @@ endpoint (:class:`sim_bridge.endpoint.Endpoint`). Between them sits the state es
 (:mod:`flightmodel.estimate`): the autopilot's loops and every position/velocity the endpoint
 reports see truth + the estimate error, as on a real autopilot (its loops act on its EKF), so
 with an error model on the true vehicle wanders in hover; the truth goes to the optional truth
-log (:mod:`sim_bridge.truth`). :class:`RealTimeLoop` steps any number of
-vehicles on one fixed tick (250 Hz by default) against the wall clock, waiting on their
-sockets between ticks so commands are handled as they arrive.
+log (:mod:`sim_bridge.truth`). The endpoint is sans-I/O; the vehicle's transports
+(:mod:`sim_bridge.transport`: UDP at PX4 SITL's ports, optionally a serial device) move its
+bytes. :class:`RealTimeLoop` steps any number of vehicles on one fixed tick (250 Hz by default)
+against the wall clock, waiting on their transports between ticks so commands are handled as
+they arrive.
 
 Real-time policy: each vehicle has its own clock that starts at 0 when the loop starts and
 advances by exactly one tick per step. When the process falls behind, the loop runs ticks back
@@ -33,8 +35,15 @@ import numpy as np
 from flightmodel.estimate import EstimateBatch, derive_seed, estimate_params
 from sim_bridge.airframe import Airframe
 from sim_bridge.autopilot import Autopilot, VehicleState
-from sim_bridge.endpoint import GCS_TARGET_DEFAULT, Endpoint, Kinematics
+from sim_bridge.endpoint import GCS_TARGET_DEFAULT, Endpoint, Kinematics, default_links
 from sim_bridge.params import ParamTable
+from sim_bridge.transport import (
+    SerialTransport,
+    Transport,
+    open_udp,
+    parse_serial_url,
+    serial_link,
+)
 from sim_bridge.truth import TruthLog
 
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL default home (lat deg, lon deg, m AMSL)
@@ -71,9 +80,11 @@ class EmulatedVehicle:
         seed: int = 0,
         truth_log: str | Path | None = None,
         timing: str = "fast",
+        serial: str | None = None,
+        udp: bool = True,
     ) -> None:
-        """Create and bind the vehicle (raises OSError when a port is taken or the truth log
-        cannot be opened, ValueError on bad arguments). ``response``: a name of
+        """Create and bind the vehicle (raises OSError when a port is taken, the serial device
+        or the truth log cannot be opened, ValueError on bad arguments). ``response``: a name of
         :data:`flightmodel.response.RESPONSES` ("realistic" follows ``autopilot``);
         ``response_bias_enu``: the realisation bias [m/s^2 ENU], None = the response's draw for
         this instance in a run seeded ``seed``.
@@ -81,7 +92,10 @@ class EmulatedVehicle:
         ``estimate``: the estimate-error model (:func:`flightmodel.estimate.estimate_params`;
         ``auto`` = none with the ideal response, the flavour's EKF otherwise); its noise key
         is ``derive_seed(seed, instance)``. ``truth_log``: JSON-lines ground-truth file.
-        ``timing``: "real", "fast" or "auto" (:func:`resolve_timing`)."""
+        ``timing``: "real", "fast" or "auto" (:func:`resolve_timing`). ``serial``: also serve
+        MAVLink on a serial device, ``serial:///dev/ttyX:BAUD``
+        (:func:`sim_bridge.transport.parse_serial_url`). ``udp``: False binds no UDP port (the
+        endpoint's UDP links then queue their frames for the caller: an in-memory vehicle)."""
         if instance < 0:
             raise ValueError("instance must be >= 0")
         timing = resolve_timing(timing, response)
@@ -100,25 +114,36 @@ class EmulatedVehicle:
                                  bias_seed=seed)
         self.autopilot = Autopilot(autopilot, self.params, home_alt_amsl_m=home[2],
                                    timing=timing)
-        self.endpoint = Endpoint(instance, self.autopilot, self.params, home, gcs_port,
-                                 api_target_port, api_bind_port, gcs_bind_port)
+        links = default_links(instance, gcs_port, api_target_port)
+        serial_dev = parse_serial_url(serial) if serial is not None else None
+        if serial_dev is not None:
+            links.append(serial_link(serial_dev[0]))
+        self.endpoint = Endpoint(instance, self.autopilot, self.params, home, links)
+        self.transports: list[Transport] = []
         self.truth: TruthLog | None = None
-        if truth_log is not None:
-            try:
+        try:
+            if udp:
+                self.transports.extend(open_udp(self.endpoint, instance, api_bind_port,
+                                                gcs_bind_port))
+            if serial_dev is not None:
+                self.transports.append(SerialTransport(self.endpoint.link("serial"),
+                                                       *serial_dev))
+            if truth_log is not None:
                 self.truth = TruthLog(truth_log, {
                     "instance": instance, "sysid": self.sysid, "autopilot": autopilot,
                     "response": response, "estimate": self.estimate_params.name,
                     "seed": int(seed), "home": [float(h) for h in home]})
-            except OSError:
-                self.endpoint.close()
-                raise
+        except OSError:
+            for t in self.transports:
+                t.close()
+            raise
         self._weight_n = self.airframe.params.weight_n
         self.now_s = 0.0
 
     @property
-    def sockets(self) -> list:
-        """The endpoint's sockets (to wait on)."""
-        return self.endpoint.sockets
+    def sockets(self) -> list[Transport]:
+        """The vehicle's transports (each has ``fileno()``: what to wait on)."""
+        return self.transports
 
     def true_enu(self) -> tuple[np.ndarray, np.ndarray]:
         """True (position, velocity) ENU m, m/s from home."""
@@ -177,16 +202,24 @@ class EmulatedVehicle:
     def service(self, now_s: float) -> None:
         """Send the telemetry, heartbeats and events due at ``now_s``; log the truth."""
         self.endpoint.service(now_s, self.kinematics)
+        self.flush()
         if self.truth is not None and self.truth.due(now_s):
             self.truth.write(now_s, *self.true_enu(), *self.estimate_enu())
 
-    def receive(self, sock, now_s: float) -> None:
-        """Handle the datagrams waiting on ``sock``."""
-        self.endpoint.receive(sock, now_s)
+    def receive(self, transport: Transport, now_s: float) -> None:
+        """Handle what is waiting on ``transport`` and send the replies at once."""
+        transport.receive(self.endpoint, now_s)
+        self.flush()
+
+    def flush(self) -> None:
+        """Write every link's queued frames through its transport."""
+        for t in self.transports:
+            t.flush()
 
     def close(self) -> None:
-        """Close the sockets and the truth log."""
-        self.endpoint.close()
+        """Close the transports and the truth log."""
+        for t in self.transports:
+            t.close()
         if self.truth is not None:
             self.truth.close()
 
@@ -217,12 +250,14 @@ class RealTimeLoop:
         self.sim_t = 0.0  # the vehicles' clock [s]; continues across run() calls
         self._sel = selectors.DefaultSelector()
         for v in self.vehicles:
-            for s in v.sockets:
-                self._sel.register(s, selectors.EVENT_READ, v)
+            for t in v.transports:
+                self._sel.register(t, selectors.EVENT_READ, v)
 
     def _drain(self, timeout: float, now_s: float) -> None:
         for key, _ in self._sel.select(timeout):
             key.data.receive(key.fileobj, now_s)
+            if key.fileobj.closed:  # a serial device hung up: stop waiting on it
+                self._sel.unregister(key.fileobj)
 
     def run(self, should_stop: Callable[[], bool], duration_s: float | None = None) -> LoopStats:
         """Run until ``should_stop()`` is true (checked at least every tick) or for
@@ -269,7 +304,7 @@ class RealTimeLoop:
         return st
 
     def close(self) -> None:
-        """Close the selector and every vehicle's sockets."""
+        """Close the selector and every vehicle's transports."""
         self._sel.close()
         for v in self.vehicles:
             v.close()

@@ -20,6 +20,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="instance I >= 0: sysid I+1, binds 127.0.0.1:14580+I, sends to 14540+I")
     p.add_argument("--truth-log", default=None, metavar="PATH",
                    help="write the ground truth (and the estimate) as JSON lines at 20 Hz")
+    p.add_argument("--serial", default=None, metavar="serial:///dev/ttyX:BAUD",
+                   help="also serve MAVLink on this serial device (8N1 raw, default 57600 "
+                   "baud) with the API link's stream rates; the UDP links stay")
     p.set_defaults(func=run)
 
 
@@ -170,14 +173,19 @@ def open_vehicles(instances: list[int], opts: dict, homes: list | None = None,
         for k, i in enumerate(instances):
             home = homes[k] if homes else opts["home"]
             truth = truth_logs[k] if truth_logs else None
+            serial = opts.get("serial")
             try:
                 made.append(EmulatedVehicle(i, opts["autopilot"], home, opts["response"],
                                             opts["gcs_port"],
                                             response_bias_enu=opts.get("response_bias"),
                                             estimate=opts["estimate"],
                                             seed=opts["seed"], truth_log=truth,
-                                            timing=opts.get("timing", "fast")))
+                                            timing=opts.get("timing", "fast"), serial=serial))
             except OSError as exc:
+                if serial is not None and exc.filename == opts["serial_path"]:
+                    raise UserError(f"--serial: {exc.filename}: cannot open ({exc.strerror}); "
+                                    "give an existing serial device, e.g. "
+                                    "serial:///dev/ttyUSB0:57600") from None
                 if truth is not None and exc.filename is not None:
                     raise UserError(f"--truth-log: {truth}: cannot write ({exc.strerror}); "
                                     "give a path in an existing, writable directory") from None
@@ -218,6 +226,17 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--instance: required; give the instance number, e.g. --instance 0")
     inst = _int(args.instance, "--instance", 0, 254, "instance I gives sysid I+1 (0..254)")
     opts = vehicle_options(args)
+    serial = ""
+    if args.serial is not None:
+        from sim_bridge.transport import parse_serial_url
+
+        try:
+            path, baud = parse_serial_url(args.serial)
+        except ValueError as exc:
+            raise UserError(f"--serial: {exc}; give serial:///dev/ttyX:BAUD, e.g. "
+                            "serial:///dev/ttyUSB0:57600") from None
+        opts["serial"], opts["serial_path"] = args.serial, path
+        serial = f", serial {path} {baud} baud"
     check_ports([inst], opts["gcs_port"])
     vehicles = open_vehicles([inst], opts, truth_logs=truth_log_paths(args.truth_log, [inst]))
     gcs = (f"gcs 127.0.0.1:{18570 + inst} -> 127.0.0.1:{opts['gcs_port']}"
@@ -227,6 +246,7 @@ def run(args: argparse.Namespace) -> int:
     label = (f"vehicle: instance {inst} sysid {inst + 1} {opts['autopilot']} "
              f"{opts['response']}{bias} estimate {opts['estimate']} timing {vehicles[0].timing}: "
              f"api 127.0.0.1:{14580 + inst} -> 127.0.0.1:{14540 + inst}, "
-             f"{gcs}, home {opts['home'][0]:.7f},{opts['home'][1]:.7f},{opts['home'][2]:.1f}")
+             f"{gcs}{serial}, home {opts['home'][0]:.7f},{opts['home'][1]:.7f},"
+             f"{opts['home'][2]:.1f}")
     sys.stdout.flush()
     return run_loop(vehicles, opts, label, f"vehicle: instance {inst}")
