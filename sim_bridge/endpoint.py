@@ -216,7 +216,7 @@ def default_links(instance: int, gcs_port: int = GCS_TARGET_DEFAULT,
     """PX4 SITL's links of ``instance``: "api" sending to 127.0.0.1:14540+instance (or
     ``api_target_port``) and, unless ``gcs_port`` is 0, "gcs" sending to 127.0.0.1:gcs_port."""
     target = API_TARGET_BASE + instance if api_target_port is None else api_target_port
-    links = [LinkSpec("api", (HOST, target), "api")]
+    links = [LinkSpec("api", (HOST, target) if target else None, "api")]
     if gcs_port:
         links.append(LinkSpec("gcs", (HOST, gcs_port), "gcs"))
     return links

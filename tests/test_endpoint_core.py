@@ -569,3 +569,45 @@ def test_bad_serial_option_is_one_line_exit_2(value: str, needle: str) -> None:
                        env=cli_env(), capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     assert "--serial" in r.stderr and needle in r.stderr
+
+
+# ------------------------------------------------------------------ UDP transport, in process
+
+
+def test_udp_transport_replies_to_the_sender_and_streams_to_the_target() -> None:
+    companion = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    companion.bind(API_TARGET)  # where instance 11's API link sends (a MAVSDK udpin)
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a second client, any port
+    v = EmulatedVehicle(INSTANCE, gcs_port=0)
+    try:
+        (api,) = v.transports
+        assert api.bind_port == 14580 + INSTANCE
+        v.tick(0.0, DT)
+        v.service(0.02)
+        rx = common.MAVLink(None)
+        first = _read_frames(companion.fileno(), rx, 1.0)
+        assert any(m.get_type() == "HEARTBEAT" for m in first)
+        other.sendto(Client().command(400, 1), ("127.0.0.1", api.bind_port))
+        assert select.select([api], [], [], 1.0)[0]
+        v.receive(api, 0.04)  # handled and answered at once
+        ack = [m for m in _read_frames(other.fileno(), common.MAVLink(None), 1.0)
+               if m.get_type() == "COMMAND_ACK"]
+        assert [(a.command, a.result) for a in ack] == [(400, 0)]
+        assert api.link.peers == [API_TARGET, ("127.0.0.1", other.getsockname()[1])]
+    finally:
+        v.close()
+        companion.close()
+        other.close()
+
+
+def test_a_taken_port_releases_the_ports_already_bound() -> None:
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    blocker.bind(("127.0.0.1", 18570 + INSTANCE))  # the GCS link's port
+    try:
+        with pytest.raises(OSError):
+            EmulatedVehicle(INSTANCE)
+    finally:
+        blocker.close()
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 14580 + INSTANCE))  # the API port was released
+    probe.close()
