@@ -8,12 +8,13 @@ tick by tick at 250 Hz: ``tick`` (autopilot + airframe), ``service`` (heartbeat,
 streams: ~130 messages/s encoded and sent over UDP) and, when a setpoint is waiting, ``receive``
 (decode, handle). Reported: CPU microseconds per simulated second, for the whole vehicle and for
 its MAVLink side alone (service + receive), best of ``--repeat`` runs (process time, so other
-load on the machine matters little).
+load on the machine matters little). ``--vehicles N`` steps N such vehicles together (ports
+24900+k / 25900+k), as ``sim-bridge swarm`` does; the figures stay per vehicle.
 
 The script only uses ``EmulatedVehicle``'s ``tick``/``service``/``receive``/``sockets``, so the
 same file copied into an older checkout's ``benchmarks/`` measures that checkout.
 
-    python3 benchmarks/bench_endpoint.py [--seconds 20] [--repeat 5]
+    python3 benchmarks/bench_endpoint.py [--seconds 20] [--repeat 5] [--vehicles 1]
 """
 
 from __future__ import annotations
@@ -36,56 +37,71 @@ BIND_PORT, TARGET_PORT = 24900, 25900
 TICK_S = 1.0 / 250.0
 
 
-def run_once(sim_seconds: float) -> dict:
-    """One measured run; CPU seconds of the whole vehicle and of its MAVLink side."""
-    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sink.bind(("127.0.0.1", TARGET_PORT))
-    sink.setblocking(False)
+def run_once(sim_seconds: float, count: int = 1) -> dict:
+    """One measured run of ``count`` vehicles stepped together; CPU seconds of the whole
+    vehicles and of their MAVLink side, per vehicle."""
+    sinks, vehicles = [], []
     client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     mav = common.MAVLink(None, srcSystem=255, srcComponent=190)
-    v = EmulatedVehicle(0, gcs_port=0, api_bind_port=BIND_PORT, api_target_port=TARGET_PORT)
     try:
-        rx = v.sockets[0]
-        v.autopilot.update(0.0, v.state_ned())
-        assert v.autopilot.arm(0.0).ok and v.autopilot.takeoff(0.0, math.nan).ok
+        for k in range(count):
+            sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sink.bind(("127.0.0.1", TARGET_PORT + k))
+            sink.setblocking(False)
+            sinks.append(sink)
+            vehicles.append(EmulatedVehicle(k, gcs_port=0, api_bind_port=BIND_PORT + k,
+                                            api_target_port=TARGET_PORT + k))
+        rxs = [v.sockets[0] for v in vehicles]
+        for v in vehicles:
+            v.autopilot.update(0.0, v.state_ned())
+            assert v.autopilot.arm(0.0).ok and v.autopilot.takeoff(0.0, math.nan).ok
         t = 0.0
         for _ in range(int(4.0 / TICK_S)):  # climb to the hover
-            v.tick(t, TICK_S)
+            for v in vehicles:
+                v.tick(t, TICK_S)
             t += TICK_S
-            v.service(t)
-            _drain(sink)
-        setpoint = mav.set_position_target_local_ned_encode(
-            0, 1, 1, common.MAV_FRAME_LOCAL_NED, 0b0000_1001_1100_0111, 0, 0, 0, 0.0, 0, 0,
-            0, 0, 0, 0, 0).pack(mav)
+            for v in vehicles:
+                v.service(t)
+            for sink in sinks:
+                _drain(sink)
+        setpoints = [mav.set_position_target_local_ned_encode(
+            0, k + 1, 1, common.MAV_FRAME_LOCAL_NED, 0b0000_1001_1100_0111, 0, 0, 0, 0.0, 0, 0,
+            0, 0, 0, 0, 0).pack(mav) for k in range(count)]
         n_ticks = int(sim_seconds / TICK_S)
         cpu_tick = cpu_mav = 0.0
-        received = 0
         for k in range(n_ticks):
             if k % 5 == 0:
-                client.sendto(setpoint, ("127.0.0.1", BIND_PORT))
+                for j in range(count):
+                    client.sendto(setpoints[j], ("127.0.0.1", BIND_PORT + j))
             c0 = time.process_time()
-            v.tick(t, TICK_S)
+            for v in vehicles:
+                v.tick(t, TICK_S)
             c1 = time.process_time()
             t += TICK_S
-            v.service(t)
+            for v in vehicles:
+                v.service(t)
             if k % 5 == 0:
-                v.receive(rx, t)
-                received += 1
+                for v, rx in zip(vehicles, rxs, strict=True):
+                    v.receive(rx, t)
             c2 = time.process_time()
             cpu_tick += c1 - c0
             cpu_mav += c2 - c1
             if k % 25 == 0:
-                _drain(sink)
-        setpoints = v.endpoint.counters["setpoints"]
-        tx = v.endpoint.counters["tx"]
+                for sink in sinks:
+                    _drain(sink)
+        setpoints_handled = sum(v.endpoint.counters["setpoints"] for v in vehicles)
+        tx = sum(v.endpoint.counters["tx"] for v in vehicles)
     finally:
-        v.close()
-        sink.close()
+        for v in vehicles:
+            v.close()
+        for sink in sinks:
+            sink.close()
         client.close()
-    return {"cpu_us_per_sim_s_vehicle": (cpu_tick + cpu_mav) / sim_seconds * 1e6,
-            "cpu_us_per_sim_s_mavlink": cpu_mav / sim_seconds * 1e6,
-            "setpoints_handled": setpoints, "receives": received,
-            "messages_sent_per_sim_s": tx / (sim_seconds + 4.0)}
+    per = sim_seconds * count
+    return {"cpu_us_per_sim_s_vehicle": (cpu_tick + cpu_mav) / per * 1e6,
+            "cpu_us_per_sim_s_mavlink": cpu_mav / per * 1e6,
+            "setpoints_handled": setpoints_handled,
+            "messages_sent_per_sim_s": tx / (sim_seconds + 4.0) / count}
 
 
 def _drain(sock: socket.socket) -> None:
@@ -100,11 +116,14 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="simulated seconds per run")
     ap.add_argument("--repeat", type=int, default=5, help="runs; the best is reported")
+    ap.add_argument("--vehicles", type=int, default=1,
+                    help="vehicles stepped together, each with its own setpoint stream "
+                    "(figures are per vehicle)")
     args = ap.parse_args()
-    runs = [run_once(args.seconds) for _ in range(args.repeat)]
+    runs = [run_once(args.seconds, args.vehicles) for _ in range(args.repeat)]
     best = min(runs, key=lambda r: r["cpu_us_per_sim_s_mavlink"])
     out = {
-        "sim_seconds": args.seconds, "repeat": args.repeat,
+        "vehicles": args.vehicles, "sim_seconds": args.seconds, "repeat": args.repeat,
         "mavlink_us_per_sim_s_best": round(best["cpu_us_per_sim_s_mavlink"]),
         "mavlink_us_per_sim_s_all": [round(r["cpu_us_per_sim_s_mavlink"]) for r in runs],
         "vehicle_us_per_sim_s_best": round(min(r["cpu_us_per_sim_s_vehicle"] for r in runs)),
