@@ -19,7 +19,8 @@ from pymavlink import mavutil
 
 from benchmarks.bench_timing import probe, start_vehicle, stop
 from companion.errors import UserError
-from sim_bridge.autopilot import AP_WARMUP, PX4_WARMUP
+from sim_bridge.flavours.ardupilot import AP_WARMUP
+from sim_bridge.flavours.px4 import PX4_WARMUP
 from sim_bridge.vehicle import EmulatedVehicle, resolve_timing
 
 DT = 1.0 / 250.0
