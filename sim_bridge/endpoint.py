@@ -42,10 +42,7 @@ from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
 import pymap3d
-from pymavlink.dialects.v20 import ardupilotmega as apm_dialect
-from pymavlink.dialects.v20 import common as common_dialect
 
 from sim_bridge import autopilot as ap
 from sim_bridge.params import ParamTable
@@ -58,18 +55,12 @@ HOST = "127.0.0.1"
 MAX_PEERS = 8
 
 MAV_TYPE_QUADROTOR = 2
-MAV_AUTOPILOT_PX4 = 12
-MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 # SYS_STATUS sensor bits: GYRO|ACCEL|MAG|ABS_PRESSURE|GPS|MOTOR_OUTPUTS|AHRS|PREARM_CHECK
 SENSORS = 0x1020802F
 SENSOR_GPS = 1 << 5
 SENSOR_AHRS = 1 << 21
 SENSOR_PREARM_CHECK = 1 << 28
 SENSOR_GEOFENCE = 1 << 20
-PX4_CAPABILITIES = 0xE8FF  # 59647, what PX4 main advertises
-AP_CAPABILITIES = 0xFBEF
-PX4_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # 1.15.0 official
-AP_SW_VERSION = (4 << 24) | (5 << 16) | (0 << 8) | 255  # 4.5.0 official
 
 # message ids
 HEARTBEAT, SYS_STATUS, GPS_RAW_INT, ATTITUDE, ATTITUDE_QUATERNION = 0, 1, 24, 30, 31
@@ -77,20 +68,7 @@ RAW_IMU, SCALED_IMU, HIGHRES_IMU, EKF_STATUS_REPORT = 27, 26, 105, 193
 LOCAL_POSITION_NED, GLOBAL_POSITION_INT, VFR_HUD, BATTERY_STATUS = 32, 33, 74, 147
 AUTOPILOT_VERSION, HOME_POSITION, EXTENDED_SYS_STATE = 148, 242, 245
 
-# default stream rates [Hz] per link: PX4 "onboard" (API) and "normal" (GCS) profiles, trimmed
-PX4_API_RATES = {
-    SYS_STATUS: 2.0, EXTENDED_SYS_STATE: 5.0, LOCAL_POSITION_NED: 50.0,
-    GLOBAL_POSITION_INT: 20.0, ATTITUDE: 30.0, ATTITUDE_QUATERNION: 10.0, GPS_RAW_INT: 5.0,
-    BATTERY_STATUS: 1.0, HOME_POSITION: 0.5, VFR_HUD: 4.0,
-}
-PX4_GCS_RATES = {
-    SYS_STATUS: 1.0, EXTENDED_SYS_STATE: 1.0, LOCAL_POSITION_NED: 5.0,
-    GLOBAL_POSITION_INT: 5.0, ATTITUDE: 10.0, GPS_RAW_INT: 1.0, BATTERY_STATUS: 0.5,
-    HOME_POSITION: 0.2, VFR_HUD: 4.0,
-}
-AP_RATES = {SYS_STATUS: 0.2}
-STREAMABLE = frozenset(PX4_API_RATES) | {ATTITUDE_QUATERNION, RAW_IMU, SCALED_IMU, HIGHRES_IMU}
-AP_STREAMABLE = STREAMABLE | {EKF_STATUS_REPORT}  # ardupilotmega dialect only
+# default stream rates, streamable messages, ids and capabilities: the flavour's Profile
 MAX_RATE_HZ = 250.0
 # REQUEST_DATA_STREAM groups (ArduPilot)
 DATA_STREAMS = {
@@ -194,18 +172,19 @@ class Endpoint:
         self.params = params
         self.home = (float(home[0]), float(home[1]), float(home[2]))
         self.flavour = autopilot.flavour
-        self.is_px4 = self.flavour == "px4"
+        self.flav = autopilot.flav  # the sim_bridge.flavours.Flavour (its .profile: the wire)
+        profile = self.flav.profile
         self.real = autopilot.real
-        self.streamable = STREAMABLE if self.is_px4 else AP_STREAMABLE
-        if self.is_px4:
-            params.set("SIH_LOC_LAT0", float(home[0]))
-            params.set("SIH_LOC_LON0", float(home[1]))
-        if self.real and self.is_px4:  # PX4 keeps its home in float32 parameters
-            self.home = (float(np.float32(home[0])), float(np.float32(home[1])), self.home[2])
-        dialect = common_dialect if self.is_px4 else apm_dialect
+        self.streamable = profile.streamable
+        if profile.home_params is not None:  # PX4: SIH_LOC_LAT0/LON0
+            lat_param, lon_param = profile.home_params
+            params.set(lat_param, float(home[0]))
+            params.set(lon_param, float(home[1]))
+        self.home = self.flav.reported_home(self.home, self.real)  # PX4 real: float32
+        dialect = profile.dialect
         self.M = dialect
-        api_rates = PX4_API_RATES if self.is_px4 else AP_RATES
-        gcs_rates = PX4_GCS_RATES if self.is_px4 else AP_RATES
+        api_rates = profile.api_rates_hz
+        gcs_rates = profile.gcs_rates_hz
         target = API_TARGET_BASE + instance if api_target_port is None else api_target_port
         api_bind = API_BIND_BASE + instance if api_bind_port is None else api_bind_port
         gcs_bind = GCS_BIND_BASE + instance if gcs_bind_port is None else gcs_bind_port
@@ -374,7 +353,7 @@ class Endpoint:
                      CMD_GET_HOME: HOME_POSITION}.get(cmd, int(_fin(p[0])))
             if msgid == HOME_POSITION and not self._home_set():
                 # home not set yet: PX4 accepts and sends nothing, ArduPilot fails the request
-                res = ap.Result(ap.ACCEPTED if self.is_px4 else ap.FAILED)
+                res = ap.Result(self.flav.profile.home_unset_result)
             elif msgid in self.streamable or msgid in (AUTOPILOT_VERSION, HEARTBEAT):
                 res = ap.Result(ap.ACCEPTED)
                 follow_up = lambda: self._send_message(lk, msgid)  # noqa: E731
@@ -409,7 +388,7 @@ class Endpoint:
         if us < 0:
             lk.set_rate(msgid, None, self._now)
         elif us == 0:
-            rate = lk.default_rates.get(msgid, PX4_API_RATES.get(msgid, 1.0))
+            rate = lk.default_rates.get(msgid, self.flav.profile.reset_rates_hz.get(msgid, 1.0))
             lk.set_rate(msgid, 1.0 / rate if rate > 0 else None, self._now)
         else:
             lk.set_rate(msgid, us / 1e6, self._now)
@@ -419,14 +398,10 @@ class Endpoint:
         if msg.target_system not in (0, self.sysid):
             self.counters["not_for_us"] += 1
             return
-        cm = int(msg.custom_mode)
-        if self.is_px4:
-            res = self.autopilot.set_mode(self._now, msg.base_mode, (cm >> 16) & 0xFF,
-                                          (cm >> 24) & 0xFF)
-            cmd = CMD_DO_SET_MODE
-        else:
-            res = self.autopilot.set_mode(self._now, msg.base_mode | 1, cm)
-            cmd = 11
+        main, sub = self.flav.split_custom_mode(int(msg.custom_mode))
+        res = self.autopilot.set_mode(self._now, self.flav.set_mode_message_base(msg.base_mode),
+                                      main, sub)
+        cmd = self.flav.profile.set_mode_ack_command  # PX4: DO_SET_MODE, ArduPilot: 11
         lk.tx.command_ack_send(cmd, res.code, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         self._flush_autopilot_events()
 
@@ -484,7 +459,7 @@ class Endpoint:
             lk.tx.timesync_send(int(self._now * 1e9), msg.ts1)
 
     def _on_request_data_stream(self, lk: Link, msg) -> None:
-        if self.is_px4:  # PX4 ignores the legacy stream requests
+        if not self.flav.profile.legacy_data_streams:  # PX4 ignores the legacy requests
             self.counters["unhandled"] += 1
             self.unhandled_types["REQUEST_DATA_STREAM"] += 1
             return
@@ -533,13 +508,15 @@ class Endpoint:
 
     def _flush_autopilot_events(self) -> None:
         changed, texts = self.autopilot.drain_events()
+        profile = self.flav.profile
         if changed and (not self.real or (
-                not self.is_px4 and self.autopilot.custom_mode() != self._hb_custom_mode)):
+                profile.heartbeat_on_mode_change
+                and self.autopilot.custom_mode() != self._hb_custom_mode)):
             # fast: a mode/arming change shows at once; real: only an ArduCopter mode change
             # does, PX4 and arming wait for the 1 Hz schedule
             self._next_heartbeat = self._now
         for st in texts:
-            if self.real and self.is_px4 and st.severity >= ap.SEV_NOTICE:
+            if self.real and profile.info_texts_as_events and st.severity >= ap.SEV_NOTICE:
                 continue  # PX4 reports these as events, not STATUSTEXT
             for lk in self.links:
                 lk.tx.statustext_send(st.severity, st.text.encode()[:50])
@@ -575,8 +552,7 @@ class Endpoint:
     def _send_heartbeat(self, lk: Link) -> None:
         a = self.autopilot
         self._hb_custom_mode = a.custom_mode()
-        lk.tx.heartbeat_send(MAV_TYPE_QUADROTOR,
-                             MAV_AUTOPILOT_PX4 if self.is_px4 else MAV_AUTOPILOT_ARDUPILOTMEGA,
+        lk.tx.heartbeat_send(MAV_TYPE_QUADROTOR, self.flav.profile.mav_autopilot,
                              a.base_mode(), a.custom_mode(), a.system_status())
         self.counters["heartbeats_sent"] += 1
 
@@ -591,7 +567,7 @@ class Endpoint:
             k = self._kinematics()
             tx.local_position_ned_send(t_ms, *k.pos_ned_m, *k.vel_ned_mps)
         elif msgid == GLOBAL_POSITION_INT:
-            if self.is_px4 and not self._home_set():
+            if self.flav.profile.global_position_needs_home and not self._home_set():
                 return  # PX4 publishes no global position before it is valid
             k = self._kinematics()
             lat, lon, alt = self._geodetic()
@@ -622,7 +598,7 @@ class Endpoint:
             v = k.vel_ned_mps
             gs = math.hypot(v[0], v[1])
             cog = int(math.degrees(math.atan2(v[1], v[0])) % 360.0 * 100) % 36000
-            fix = 3 if self.is_px4 or self.autopilot.health().gps else 0
+            fix = 3 if self.flav.profile.gps_fix_before_warmup or self.autopilot.health().gps else 0
             tx.gps_raw_int_send(int(self._now * 1e6), fix, int(round(lat * 1e7)),
                                 int(round(lon * 1e7)), int(round(alt * 1000)), 80, 120,
                                 int(gs * 100), cog if gs > 0.2 else 65535, 10)
@@ -643,8 +619,7 @@ class Endpoint:
                                   int(round(alt * 1000)), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
                                   0.0, 0.0, 0.0, int(self._now * 1e6))
         elif msgid == AUTOPILOT_VERSION:
-            caps = PX4_CAPABILITIES if self.is_px4 else AP_CAPABILITIES
-            sw = PX4_SW_VERSION if self.is_px4 else AP_SW_VERSION
+            caps, sw = self.flav.profile.capabilities, self.flav.profile.sw_version
             tx.autopilot_version_send(caps, sw, sw, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
                                       0x4E4F4D0000000000 + self.sysid)
         self.counters["tx"] += 1
@@ -661,7 +636,7 @@ class Endpoint:
         health = SENSORS | SENSOR_GEOFENCE
         if not h.gps:
             health &= ~SENSOR_GPS
-            if not self.is_px4:
+            if not self.flav.profile.gps_present_before_fix:
                 present &= ~SENSOR_GPS
                 enabled &= ~SENSOR_GPS
         if not h.aligned:
