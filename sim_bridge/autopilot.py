@@ -222,10 +222,9 @@ class Autopilot:
     def _enter(self, mode: str, now_s: float) -> None:
         s = self._state
         self._guid.yaw = s.yaw_ned_rad
-        if mode in self.flav.profile.holding_modes or mode == "GUIDED":
+        if mode in self.flav.profile.holding_modes:
             self._guid.pos = s.pos_ned_m.copy()
-            if mode != "GUIDED":
-                self._takeoff_target = None
+            self._takeoff_target = None
             self._guided_stopped = False
         elif mode == "LAND":
             self._guid.pos = s.pos_ned_m.copy()
@@ -233,8 +232,8 @@ class Autopilot:
         elif mode == "RTL":
             self._rtl_stage = "climb"
             self._takeoff_target = None
-        elif mode == "OFFBOARD":
-            self._takeoff_target = None
+        else:
+            self.flav.enter_mode(self, mode, now_s)
 
     # ------------------------------------------------------------------ commands
     def arm(self, now_s: float, force: bool = False) -> Result:

@@ -307,6 +307,12 @@ class ArduPilotFlavour(Flavour):
         ap.counters.setpoints_accepted += 1
         return Result(ACCEPTED)
 
+    def enter_mode(self, ap: Autopilot, mode: str, now_s: float) -> None:
+        """GUIDED holds where it was entered (a take-off target is kept) until a target."""
+        if mode == "GUIDED":
+            ap._guid.pos = ap._state.pos_ned_m.copy()
+            ap._guided_stopped = False
+
     def mode_output(self, ap: Autopilot, now_s: float, dt_s: float) -> Output | None:
         """GUIDED: the take-off, then the guided target with the GUID_TIMEOUT failsafe."""
         if ap.mode == "GUIDED":

@@ -195,6 +195,11 @@ class Flavour(ABC):
         message's ``frame``; on acceptance set ``ap.setpoint`` and count it."""
 
     @abstractmethod
+    def enter_mode(self, ap: Autopilot, mode: str, now_s: float) -> None:
+        """Set up a flavour-specific ``mode`` (not a holding mode, LAND or RTL) on entry,
+        also when re-entered (arming in it)."""
+
+    @abstractmethod
     def mode_output(self, ap: Autopilot, now_s: float, dt_s: float) -> Output | None:
         """The command of an armed ``ap`` in a flavour-specific mode (PX4 OFFBOARD/TAKEOFF,
         ArduPilot GUIDED, including their failsafes), None for the shared modes."""

@@ -335,6 +335,11 @@ class Px4Flavour(Flavour):
         ap.counters.setpoints_accepted += 1
         return Result(ACCEPTED)
 
+    def enter_mode(self, ap: Autopilot, mode: str, now_s: float) -> None:
+        """OFFBOARD drops any take-off target (TAKEOFF sets its own)."""
+        if mode == "OFFBOARD":
+            ap._takeoff_target = None
+
     def mode_output(self, ap: Autopilot, now_s: float, dt_s: float) -> Output | None:
         """OFFBOARD (with the offboard-loss failsafe to HOLD) and TAKEOFF."""
         if ap.mode == "OFFBOARD":
