@@ -258,6 +258,6 @@ def _first(sock: socket.socket, rx, mtype: str):
         except TimeoutError:
             continue
         for msg in rx.parse_buffer(data) or []:
-            if msg.get_type() == mtype:
+            if msg.get_type() == mtype and msg.get_srcSystem() == INSTANCE + 1:
                 return msg
     raise AssertionError(f"no {mtype} received")
