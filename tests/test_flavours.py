@@ -168,7 +168,7 @@ def test_flavour_reads_only_parameters_of_its_own_table(name: str) -> None:
     table = fl.param_table(7)
     assert table.names() == ParamTable.for_autopilot(name, 7).names()
     lim = fl.loop_limits(table)
-    assert all(v > 0 for v in dataclasses.astuple(lim))
+    assert all(v > 0 for v in lim)
     for real in (False, True):
         for height in (0.5, 3.0, 8.0, 30.0):
             assert fl.land_speed(table, height, real) > 0

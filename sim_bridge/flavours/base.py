@@ -18,7 +18,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType, ModuleType
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
 import numpy as np
 
@@ -72,12 +72,12 @@ class Profile:
     home_unset_result: int  # MAV_RESULT of a home request before the home is set
 
 
-@dataclass(frozen=True)
-class LoopLimits:
+class LoopLimits(NamedTuple):
     """Gains and limits of the cascaded position/velocity loops (NED, SI units).
 
     Position P gains [1/s], velocity P gains [1/s], default speed limits [m/s] and
-    acceleration limits [m/s^2] (up = -z, down = +z)."""
+    acceleration limits [m/s^2] (up = -z, down = +z). A NamedTuple: built on every loop
+    call (parameters may change), so cheaper than a frozen dataclass."""
 
     kp_xy: float
     kp_z: float
