@@ -1,16 +1,13 @@
 """The autopilot flavour classes (sim_bridge.flavours): registry, mode encoding, the rules each
-flavour enforces on the shared mode machine, and a real-UDP check of what the endpoint sends.
-
-Ports: emulator instance 10 (binds 14590, sends to 14550), no GCS link.
+flavour enforces on the shared mode machine, and what the endpoint core sends for each flavour
+(in memory, no socket).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import socket
 import struct
-import time
 
 import numpy as np
 import pytest
@@ -20,7 +17,7 @@ from flightmodel.response import AUTOPILOTS
 from sim_bridge import autopilot as ap
 from sim_bridge import flavours
 from sim_bridge.autopilot import Autopilot, VehicleState
-from sim_bridge.endpoint import Endpoint, Kinematics
+from sim_bridge.endpoint import Endpoint, Kinematics, LinkSpec
 from sim_bridge.flavours import ArduPilotFlavour, Flavour, Px4Flavour, flavour_for, register
 from sim_bridge.params import PARAM_TYPE_INT32, ParamTable
 
@@ -214,50 +211,38 @@ def test_a_minimal_third_flavour_registers_and_flies_the_machine(monkeypatch) ->
                           ("ardupilot", apm.MAV_AUTOPILOT_ARDUPILOTMEGA, 11)])
 def test_endpoint_speaks_the_flavour_profile(name: str, mav_autopilot: int,
                                              set_mode_ack: int) -> None:
+    """The endpoint core (in memory) sends the flavour's HEARTBEAT and acks SET_MODE as it."""
     fl = flavour_for(name)
     a = autopilot(name)
-    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    client.bind(("127.0.0.1", 14540 + INSTANCE))
-    client.settimeout(0.5)
-    ep = Endpoint(INSTANCE, a, a.params, (47.397742, 8.545594, 488.0), gcs_port=0)
-    try:
-        kin = Kinematics((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
-                         (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-        rx = apm.MAVLink(None)
-        ep.service(1.0, lambda: kin)
-        hb = _first(client, rx, "HEARTBEAT")
-        assert hb.autopilot == mav_autopilot == fl.profile.mav_autopilot
-        assert hb.custom_mode == fl.custom_mode(fl.profile.boot_mode)
-        tx_buf = bytearray()
+    gcs_peer = ("127.0.0.1", 14540 + INSTANCE)
+    ep = Endpoint(INSTANCE, a, a.params, (47.397742, 8.545594, 488.0),
+                  links=[LinkSpec("api", gcs_peer)])
+    kin = Kinematics((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0),
+                     (0.0, 0.0, 0.0))
+    rx = apm.MAVLink(None)
+    ep.service(1.0, lambda: kin)
+    hb = _first(ep, rx, "HEARTBEAT")
+    assert hb.autopilot == mav_autopilot == fl.profile.mav_autopilot
+    assert hb.custom_mode == fl.custom_mode(fl.profile.boot_mode)
+    tx_buf = bytearray()
 
-        class Sink:
-            def write(self, b: bytes) -> None:
-                tx_buf.extend(b)
+    class Sink:
+        def write(self, b: bytes) -> None:
+            tx_buf.extend(b)
 
-        gcs = apm.MAVLink(Sink(), srcSystem=255, srcComponent=190)
-        gcs.set_mode_send(INSTANCE + 1, 1, fl.custom_mode("LAND"))  # SET_MODE, disarmed
-        land_ok_disarmed = name == "ardupilot"  # ArduCopter switches, PX4 refuses
-        client.sendto(bytes(tx_buf), ("127.0.0.1", 14580 + INSTANCE))
-        deadline = time.monotonic() + 2.0
-        while not ep.receive(ep.sockets[0], 1.1) and time.monotonic() < deadline:
-            time.sleep(0.005)
-        ack = _first(client, rx, "COMMAND_ACK")
-        assert ack.command == set_mode_ack  # ArduPilot acks SET_MODE as command 11
-        assert (ack.result == ap.ACCEPTED) == land_ok_disarmed
-        assert (a.mode == "LAND") == land_ok_disarmed
-    finally:
-        ep.close()
-        client.close()
+    gcs = apm.MAVLink(Sink(), srcSystem=255, srcComponent=190)
+    gcs.set_mode_send(INSTANCE + 1, 1, fl.custom_mode("LAND"))  # SET_MODE, disarmed
+    land_ok_disarmed = name == "ardupilot"  # ArduCopter switches, PX4 refuses
+    ep.receive("api", bytes(tx_buf), gcs_peer, 1.1)
+    ack = _first(ep, rx, "COMMAND_ACK")
+    assert ack.command == set_mode_ack  # ArduPilot acks SET_MODE as command 11
+    assert (ack.result == ap.ACCEPTED) == land_ok_disarmed
+    assert (a.mode == "LAND") == land_ok_disarmed
 
 
-def _first(sock: socket.socket, rx, mtype: str):
-    deadline = time.monotonic() + 2.0
-    while time.monotonic() < deadline:
-        try:
-            data = sock.recv(4096)
-        except TimeoutError:
-            continue
-        for msg in rx.parse_buffer(data) or []:
-            if msg.get_type() == mtype and msg.get_srcSystem() == INSTANCE + 1:
+def _first(ep: Endpoint, rx, mtype: str):
+    for out in ep.outgoing():
+        for msg in rx.parse_buffer(out.data) or []:
+            if msg.get_type() == mtype:
                 return msg
-    raise AssertionError(f"no {mtype} received")
+    raise AssertionError(f"no {mtype} sent")
