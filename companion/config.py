@@ -140,6 +140,7 @@ class LimitsSection(_Section):
 class PhasesSection(_Section):
     takeoff_alt_m: float = Field(0.0, ge=0.0, le=10000.0)
     start_tolerance_m: float = Field(0.3, gt=0.0, le=10.0)
+    start_settle_s: float = Field(2.0, ge=0.0, le=60.0)
     connect_timeout_s: float = Field(30.0, gt=0.0, le=3600.0)
     # 60 s: a real ArduCopter started with its companion needs ~41 s for its EKF3 position
     healthy_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)

@@ -12,7 +12,7 @@ CONNECT          ``connect_ok`` event                   phases.connect_timeout_s
 WAIT_HEALTHY     ``healthy`` flag                       phases.healthy_timeout_s   ABORTED (fail)
 ARM              ``armed`` flag                         ``ARM_TIMEOUT_S``          ABORTED (fail)
 TAKEOFF          ``at_takeoff_alt`` flag                phases.takeoff_timeout_s   LAND (fail)
-GOTO_START       ``at_start`` flag                      phases.takeoff_timeout_s   LAND (fail)
+GOTO_START       ``at_start`` for start_settle_s        phases.takeoff_timeout_s   LAND (fail)
 READY            every peer READY, FORMATION or HOLD    phases.barrier_timeout_s   LAND (fail)
 FORMATION        every agent CONVERGED (-> HOLD)        mission.duration_s         LAND (fail)
 HOLD             converged continuously for hold_s      mission.duration_s         LAND (fail)
@@ -102,6 +102,7 @@ class PhaseTimeouts:
     land_s: float = 60.0
     arm_s: float = ARM_TIMEOUT_S
     land_descent_s: float = 60.0  # controlled descent; 0 = no descent (plain LAND at once)
+    start_settle_s: float = 2.0  # at the start point this long, continuously, before READY
 
     @classmethod
     def from_mission(cls, mission) -> PhaseTimeouts:
@@ -115,6 +116,7 @@ class PhaseTimeouts:
             formation_s=float(mission.mission.duration_s),
             hold_s=float(ph.hold_s),
             land_s=float(ph.land_timeout_s),
+            start_settle_s=float(getattr(ph, "start_settle_s", 2.0)),
             land_descent_s=(
                 float(getattr(ph, "land_descent_timeout_s", 60.0))
                 if getattr(ph, "land_mode", "formation") == "formation" else 0.0
@@ -194,6 +196,7 @@ class PhaseMachine:
         self._news: list[tuple[str, str]] = []
         self.descending = False  # LAND: controlled descent before the autopilot's LAND
         self._descent_wanted = False
+        self._at_start_since: float | None = None  # GOTO_START: at the start point since
 
     # -- helpers -------------------------------------------------------------------------
     def _go(self, phase: Phase, t_s: float, detail: str = "") -> None:
@@ -316,10 +319,17 @@ class PhaseMachine:
             elif "takeoff_failed" in ev or elapsed > to.takeoff_s:
                 self._land(t, False, "take-off failed or timed out", x.armed, x.in_air)
         elif ph == Phase.GOTO_START:
+            if not x.at_start:
+                self._at_start_since = None
             if "offboard_failed" in ev:
                 self._land(t, False, "offboard start refused", x.armed, x.in_air, descend=False)
             elif x.at_start:
-                self._go(Phase.READY, t)
+                # settled at the start (not just passing through it): the formation then
+                # starts from rest, with the observer's bias estimate warm
+                if self._at_start_since is None:
+                    self._at_start_since = t
+                if t - self._at_start_since >= to.start_settle_s:
+                    self._go(Phase.READY, t)
             elif elapsed > to.takeoff_s:
                 why = "start point not reached within takeoff_timeout_s"
                 self._land(t, False, why, True, True)

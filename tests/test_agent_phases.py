@@ -10,6 +10,7 @@ from companion.status import Phase
 TO = PhaseTimeouts(
     connect_s=5, healthy_s=5, takeoff_s=10, barrier_s=8, formation_s=30, hold_s=2, land_s=20,
     land_descent_s=0.0,  # land_mode = "direct": the controlled descent has its own tests
+    start_settle_s=0.0,  # READY at once at the start point (test_settle_at_the_start_... below)
 )
 PEERS = (2, 3, 4)
 
@@ -41,6 +42,23 @@ def _air(t: float, peers: dict, conv: dict | None = None, **kw) -> PhaseInputs:
     return PhaseInputs(
         t_s=t, armed=True, in_air=True, peer_phases=peers, converged=conv or {}, **kw
     )
+
+
+def test_settle_at_the_start_point_before_ready():
+    """READY only after start_settle_s continuously at the start point: passing through it
+    does not count, and leaving it restarts the clock."""
+    m = PhaseMachine(1, (1, *PEERS), PhaseTimeouts(**{**TO.__dict__, "start_settle_s": 2.0}))
+    m.step(PhaseInputs(t_s=0.0))
+    m.step(PhaseInputs(t_s=0.5, events=("connect_ok",)))
+    m.step(PhaseInputs(t_s=1.0, healthy=True))
+    m.step(PhaseInputs(t_s=1.5, healthy=True, armed=True))
+    s = m.step(PhaseInputs(t_s=2.0, armed=True, in_air=True, at_takeoff_alt=True))
+    assert s.phase == Phase.GOTO_START
+    assert m.step(_air(3.0, {}, at_start=True)).phase == Phase.GOTO_START
+    assert m.step(_air(4.0, {}, at_start=False)).phase == Phase.GOTO_START  # moved off it
+    assert m.step(_air(4.5, {}, at_start=True)).phase == Phase.GOTO_START
+    assert m.step(_air(6.4, {}, at_start=True)).phase == Phase.GOTO_START  # 1.9 s
+    assert m.step(_air(6.5, {}, at_start=True)).phase == Phase.READY  # 2.0 s settled
 
 
 def test_nominal_mission_completes_ok():
@@ -223,7 +241,8 @@ def test_hold_then_land_succeeds_on_a_formation_as_good_as_a_gps_estimate_allows
                        [1.0, 1 / math.sqrt(3), 2 * math.sqrt(2 / 3)]]) + [0, 0, 5.0]
     for rule, should_land, duration in ((ConvergenceRule.from_phases(mission.phases), True, 60.0),
                                         (ConvergenceRule.relative(0.01, 0.02), False, 10.0)):
-        timeouts = PhaseTimeouts(formation_s=duration, hold_s=5.0, land_descent_s=0.0)
+        timeouts = PhaseTimeouts(formation_s=duration, hold_s=5.0, land_descent_s=0.0,
+                                 start_settle_s=0.0)
         rng = np.random.default_rng(11)
         trackers = [ConvergenceTracker(rule) for _ in range(4)]
         m = PhaseMachine(1, (1, *PEERS), timeouts)

@@ -160,7 +160,10 @@ class FakeMesh:
 
 @pytest.fixture(scope="module")
 def mission():
-    return load_mission(PAPER)
+    m = load_mission(PAPER)
+    # READY at the first step at the start point (the settle time has its own phase test)
+    m.phases = m.phases.model_copy(update={"start_settle_s": 0.0})
+    return m
 
 
 class Rig:

@@ -119,7 +119,7 @@ def test_descent_velocity_rules():
 
 # ---------------------------------------------------------------- phase machine
 TO = PhaseTimeouts(connect_s=5, healthy_s=5, takeoff_s=10, barrier_s=8, formation_s=30,
-                   hold_s=2, land_s=20, land_descent_s=15)
+                   hold_s=2, land_s=20, land_descent_s=15, start_settle_s=0.0)
 PEERS = (2, 3, 4)
 
 
