@@ -168,8 +168,10 @@ class Agent:
             self._mesh = Mesh(mcfg, watch_ids=self.cfg.peers)
         if self._link is None:
             from companion.vehicle.link import open_link
+            from companion.vehicle.sanitise import Plausibility
 
-            self._link = open_link(self.mavlink_url, self.mission.mission.origin, autopilot="auto")
+            self._link = open_link(self.mavlink_url, self.mission.mission.origin, autopilot="auto",
+                                   plausibility=Plausibility.from_mission(self.mission))
 
     def _event(self, name: str, detail: str, phase: str | None = None) -> None:
         self.log.event(str(name), detail, self.phase.name if phase is None else phase)

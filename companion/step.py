@@ -99,7 +99,8 @@ class LogEvent(StrEnum):
     """Names of the flight-log ``event`` lines the agent itself writes (public: the flight log,
     ``companion status`` and the SITL report read them). The supervisor's and the phase
     machine's own event names (``neighbour_lost``, ``phase``, ...) come from those modules;
-    a link event ``e`` is logged as ``link_<e>`` (as ``e`` if it starts with ``link``)."""
+    a link event ``e`` is logged as ``link_<e>`` (as ``e`` if it starts with ``link``), the
+    part before a ``": "`` only (``"telemetry_rejected: ..."`` -> ``link_telemetry_rejected``)."""
 
     LINK = "link"
     OFFBOARD = "offboard"
@@ -115,8 +116,9 @@ class LogEvent(StrEnum):
 
 def link_event_name(e: str) -> str:
     """The flight-log event name of the link event ``e``: ``link_<e>``, or ``e`` itself if it
-    already starts with ``link``."""
-    return "link_" + e if not e.startswith("link") else e
+    already starts with ``link``; a detail after ``": "`` is not part of the name."""
+    name = e.split(": ", 1)[0]
+    return "link_" + name if not name.startswith("link") else name
 
 
 @dataclass(frozen=True)

@@ -169,8 +169,7 @@ class Supervisor:
         if self._failure is None:
             self._failure = reason
         if self._hold_since is None:
-            pos = x.pos_enu_m if x.pos_enu_m is not None else np.zeros(3)
-            self._hold_point = np.array(pos, dtype=float)
+            self._hold_point = _finite_point(x.pos_enu_m)  # None: taken at the next finite one
             self._hold_since = x.t_s
             self._hold_limit_s = limit_s
             self._hold_reason = reason
@@ -271,6 +270,10 @@ class Supervisor:
         if self._emergency:
             health |= Health.BARRIER_FAULT
 
+        # a hold started without a finite own position takes its point from the first one
+        if self._hold_since is not None and self._hold_point is None:
+            self._hold_point = _finite_point(x.pos_enu_m)
+
         # hold timer -> land
         if self._hold_since is not None and flying and not self._land_requested:
             if x.t_s - self._hold_since >= self._hold_limit_s:
@@ -302,6 +305,15 @@ class Supervisor:
     def failed_reason(self) -> str:
         """Why the supervisor ended the mission ('' if it did not)."""
         return self._failure or ""
+
+
+def _finite_point(p: np.ndarray | None) -> np.ndarray | None:
+    """A copy of the ENU position ``p`` (m) if it is a finite 3-vector, else None: a hold
+    point never comes from a missing or non-finite estimate (it would be the origin or NaN)."""
+    if p is None:
+        return None
+    a = np.array(p, dtype=float).reshape(-1)
+    return a if a.shape == (3,) and bool(np.all(np.isfinite(a))) else None
 
 
 def _pname(p: Phase | None) -> str:

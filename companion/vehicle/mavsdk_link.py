@@ -8,11 +8,21 @@ Design:
 - Telemetry arrives through MAVSDK's synchronous plugin callbacks (on MAVSDK's own thread); each
   keeps only the latest value, with its ``time.monotonic_ns()`` receive time, behind a lock.
   :meth:`MavsdkLink.telemetry` assembles a :class:`Telemetry` from them without blocking.
+- Every position sample passes :class:`companion.vehicle.sanitise.TelemetrySanitiser` first
+  (finite, lat = lon = 0, speed/range bounds, time order, jumps no vehicle can fly given the
+  mission's max speed and acceleration): a bad sample is counted in :attr:`MavsdkLink.counters`
+  (``telemetry_rejected``, ``rejected_<reason>``), reported as the link event
+  ``telemetry_rejected: ...`` at most once per ``_REJECT_REPORT_S`` (one flight-log line per
+  burst), and skipped: the previous good sample stays, nothing is blended.
 - Mission-frame position: LOCAL_POSITION_NED (the autopilot's fast stream, relative to its own
   EKF origin) plus an ENU offset to the mission origin estimated from GLOBAL_POSITION_INT via
   pymap3d (the local sample is extrapolated to the global sample's receive time; the offset is
-  low-pass filtered and re-seeded on a jump > 2 m, e.g. an EKF reset). Before both are known,
-  the position is the global one alone. Velocity: LOCAL_POSITION_NED's NED velocity, axis-swapped.
+  low-pass filtered by :class:`companion.vehicle.sanitise.OffsetEstimator`: a sample > 2 m off
+  is skipped unless 3 consecutive ones agree, e.g. an EKF reset). Before both are known, the
+  position is the global one alone. Velocity: LOCAL_POSITION_NED's NED velocity, axis-swapped.
+- Link loss (:meth:`MavsdkLink.fault`): see ``_link_lost``: no valid telemetry AND no HEARTBEAT
+  for the link timeout, or no valid position for twice that; never MAVSDK's 3-missed-heartbeat
+  disconnect (20 % packet loss trips that within minutes), which is only a link event.
 - Blocking MAVSDK requests (arm, takeoff, mode changes: up to 2-3 s inside MAVSDK) run in this
   link's own small thread pool and are bounded by ``asyncio.wait_for``.
 - Setpoints go straight to the non-blocking MAVSDK setter (no thread hop). A watchdog thread (it
@@ -43,6 +53,7 @@ from companion.vehicle.frames import (
     yaw_ned_to_enu,
 )
 from companion.vehicle.link import LinkError, LinkLost, OffboardLost, Telemetry, parse_udp_url
+from companion.vehicle.sanitise import OffsetEstimator, Plausibility, TelemetrySanitiser
 
 __all__ = ["MavsdkLink", "route_mavsdk_logs"]
 
@@ -73,6 +84,18 @@ T = TypeVar("T")
 _OFFSET_ALPHA = 0.2  # low-pass weight of a new local->mission offset sample
 _OFFSET_RESEED_M = 2.0  # offset jump that re-seeds the filter (EKF reset, new origin)
 _MAX_PAIR_SKEW_S = 0.2  # max receive-time gap between a local and a global sample to pair them
+_REJECT_REPORT_S = 5.0  # at most one "telemetry_rejected" link event per this many seconds
+_BLIND_FACTOR = 2.0  # no valid position for this many link timeouts = lost, heartbeats or not
+
+# Why 20 % packet loss cannot trip ``link_lost`` (the streams this link requests: LOCAL_POSITION_NED
+# 50 Hz, GLOBAL_POSITION_INT 5 Hz, ATTITUDE 5 Hz, HEARTBEAT 1 Hz, plus health/state streams):
+# each message is lost independently with p = 0.2. "Dead" needs every valid telemetry message
+# AND every heartbeat of one link timeout (1 s in offboard) lost: at least 50 + 5 + 5 = 60
+# messages, P <= 0.2^60 ~ 1e-42 per window. "Blind" needs 2 s without one valid position
+# (100 local + 10 global samples): P <= 0.2^110 ~ 1e-77. Over a 1 h flight (180 000 window starts
+# at 50 Hz) the union bound gives P(false link_lost) <= 2e-37. Before the first offboard start
+# (3 s bound) it is smaller still. A dead link is declared within link_timeout_s (1 s) of its
+# last message in offboard, preflight_link_timeout_s (3 s) before.
 
 
 class MavsdkLink:
@@ -85,7 +108,9 @@ class MavsdkLink:
     is flying the vehicle then: a longer bound rides out CPU starvation on a loaded SITL host
     without ever delaying a reaction while the companion commands); ``stale_setpoint_s``: age
     after which the watchdog replaces an acceleration by zero velocity; ``command_timeout_s``:
-    bound on each MAVSDK request.
+    bound on each MAVSDK request; ``plausibility``: the telemetry sanitiser's bounds (default
+    :class:`~companion.vehicle.sanitise.Plausibility`; build it from the mission with
+    :meth:`~companion.vehicle.sanitise.Plausibility.from_mission`).
     """
 
     def __init__(
@@ -98,6 +123,7 @@ class MavsdkLink:
         preflight_link_timeout_s: float = 3.0,
         stale_setpoint_s: float = 0.3,
         command_timeout_s: float = 6.0,
+        plausibility: Plausibility | None = None,
     ) -> None:
         parse_udp_url(url)
         self.url = url
@@ -122,7 +148,6 @@ class MavsdkLink:
         # latest telemetry (written by MAVSDK callbacks under self._lock)
         self._local: tuple[int, np.ndarray, np.ndarray] | None = None  # t_ns, pos NED, vel NED
         self._global: tuple[int, float, float, float] | None = None  # t_ns, lat, lon, alt AMSL
-        self._offset_enu: np.ndarray | None = None
         self._euler_rad: tuple[float, float, float] = (math.nan, math.nan, math.nan)
         self._armed = False
         self._mode = "UNKNOWN"
@@ -131,7 +156,12 @@ class MavsdkLink:
         self._landed_state = "UNKNOWN"
         self._health: dict[str, bool] = {}
         self._connected = False
-        self._last_rx_ns = 0
+        self._last_rx_ns = 0  # newest message of any kind
+        self._valid_rx_ns = 0  # newest telemetry message that passed the sanitiser
+        self._pos_rx_ns = 0  # newest accepted position sample (0 = none yet)
+        self._hb_rx_ns = 0  # newest HEARTBEAT (MAVSDK reports mode and armed once per HEARTBEAT)
+        self._reject_report_ns = 0  # time of the last "telemetry_rejected" event
+        self._rejects_unreported = 0
 
         # setpoint / offboard state
         self._offboard_active = False  # we are in offboard and want to stay there
@@ -144,6 +174,8 @@ class MavsdkLink:
             "stale_replaced": 0,
             "setpoint_errors": 0,
         }
+        self._sanitiser = TelemetrySanitiser(plausibility or Plausibility(), self.counters)
+        self._offset = OffsetEstimator(_OFFSET_ALPHA, _OFFSET_RESEED_M, counters=self.counters)
         self._watchdog: threading.Thread | None = None
         self._stop = threading.Event()
 
@@ -168,10 +200,26 @@ class MavsdkLink:
         with self._lock:
             self._events.append(name)
 
-    def _rx(self) -> int:
+    def _rx(self, valid: bool = True) -> int:
         t = time.monotonic_ns()
         self._last_rx_ns = t
+        if valid:
+            self._valid_rx_ns = t
         return t
+
+    def _rejected(self, t_ns: int, stream: str, reason: str) -> None:
+        """Count-and-skip bookkeeping of a rejected sample (under self._lock): one link event
+        per burst (at most one per ``_REJECT_REPORT_S``), counters already bumped."""
+        self._rejects_unreported += 1
+        if self._reject_report_ns and t_ns - self._reject_report_ns < _REJECT_REPORT_S * 1e9:
+            return
+        n, self._rejects_unreported = self._rejects_unreported, 0
+        self._reject_report_ns = t_ns
+        total = self.counters["telemetry_rejected"]
+        self._events.append(
+            f"telemetry_rejected: {stream} sample skipped ({reason}); {n} since the last report, "
+            f"{total} in all"
+        )
 
     def _require(self, what: str) -> None:
         if self._offboard is None:
@@ -220,7 +268,7 @@ class MavsdkLink:
             )
         self.autopilot = found
         self._connected = True
-        self._last_rx_ns = time.monotonic_ns()
+        self._last_rx_ns = self._valid_rx_ns = self._hb_rx_ns = time.monotonic_ns()
         await self._call("connect: plugins", self._make_plugins, 5.0)
         await self._request_streams()
         self._watchdog = threading.Thread(
@@ -275,36 +323,48 @@ class MavsdkLink:
     # ------------------------------------------------------------------ callbacks (MAVSDK thread)
 
     def _on_local(self, pv: Any, _ud: Any = None) -> None:
-        t = self._rx()
+        t = self._rx(valid=False)
         p = np.array([pv.position.north_m, pv.position.east_m, pv.position.down_m], dtype=float)
-        v = np.array([pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s])
+        v = np.array([pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s],
+                     dtype=float)
         with self._lock:
-            self._local = (t, p, v.astype(float))
+            why = self._sanitiser.check_local(t, p, v)
+            if why is not None:
+                self._rejected(t, "LOCAL_POSITION_NED", why)
+                return
+            self._local = (t, p, v)
+            self._valid_rx_ns = self._pos_rx_ns = t
 
     def _on_global(self, pos: Any, _ud: Any = None) -> None:
-        t = self._rx()
+        t = self._rx(valid=False)
         lat, lon, alt = pos.latitude_deg, pos.longitude_deg, pos.absolute_altitude_m
-        if not all(math.isfinite(x) for x in (lat, lon, alt)):
-            return
-        g_enu = geodetic_to_enu(lat, lon, alt, self.origin)
+        finite = all(math.isfinite(x) for x in (lat, lon, alt))
+        g_enu = geodetic_to_enu(lat, lon, alt, self.origin) if finite else None
         with self._lock:
+            why = self._sanitiser.check_global(t, lat, lon, alt, g_enu)
+            if why is not None or g_enu is None:
+                self._rejected(t, "GLOBAL_POSITION_INT", why or "nonfinite")
+                return
             self._global = (t, lat, lon, alt)
+            self._valid_rx_ns = self._pos_rx_ns = t
             if self._local is None:
                 return
             tl, p_ned, v_ned = self._local
             dt = (t - tl) * 1e-9
-            if abs(dt) > _MAX_PAIR_SKEW_S or not np.all(np.isfinite(p_ned)):
+            if abs(dt) > _MAX_PAIR_SKEW_S:
                 return
             local_enu = ned_to_enu(p_ned) + ned_to_enu(v_ned) * dt
-            sample = g_enu - local_enu
-            off = self._offset_enu
-            if off is None or float(np.linalg.norm(sample - off)) > _OFFSET_RESEED_M:
-                self._offset_enu = sample
-            else:
-                self._offset_enu = off + _OFFSET_ALPHA * (sample - off)
+            self._offset.update(g_enu - local_enu)
 
     def _on_euler(self, e: Any, _ud: Any = None) -> None:
-        self._rx()
+        t = self._rx(valid=False)
+        if not all(math.isfinite(x) for x in (e.roll_deg, e.pitch_deg, e.yaw_deg)):
+            with self._lock:
+                self._sanitiser.counters["telemetry_rejected"] += 1
+                self._sanitiser.counters["rejected_nonfinite"] += 1
+                self._rejected(t, "ATTITUDE", "nonfinite")
+            return
+        self._valid_rx_ns = t
         with self._lock:
             self._euler_rad = (
                 math.radians(e.roll_deg),
@@ -313,12 +373,12 @@ class MavsdkLink:
             )
 
     def _on_armed(self, armed: bool, _ud: Any = None) -> None:
-        self._rx()
+        self._hb_rx_ns = self._rx()
         with self._lock:
             self._armed = bool(armed)
 
     def _on_mode(self, mode: Any, _ud: Any = None) -> None:
-        t = self._rx()
+        t = self._hb_rx_ns = self._rx()
         name = getattr(mode, "name", str(mode))
         with self._lock:
             self._mode = name
@@ -357,15 +417,15 @@ class MavsdkLink:
         with self._lock:
             was = self._connected
             self._connected = bool(connected)
-            if was and not connected:
-                self._events.append("link_lost")
+            if was and not connected:  # MAVSDK: 3 s without HEARTBEAT; fault() decides
+                self._events.append("heartbeat_timeout")
 
     # ------------------------------------------------------------------ state
 
     def telemetry(self) -> Telemetry | None:
         """Latest state in the mission frame, or None before the first position sample."""
         with self._lock:
-            local, glob, off = self._local, self._global, self._offset_enu
+            local, glob, off = self._local, self._global, self._offset.value
             euler, health = self._euler_rad, dict(self._health)
             armed, mode, in_air, landed = self._armed, self._mode, self._in_air, self._landed_state
             last_rx = self._last_rx_ns
@@ -412,13 +472,28 @@ class MavsdkLink:
         agent calls ``hold()``, ``land()`` or ``start_offboard()``."""
         if self._system is None:
             return None
-        silence = (time.monotonic_ns() - self._last_rx_ns) * 1e-9
+        lost = self._link_lost(time.monotonic_ns())
+        return lost if lost is not None else self._offboard_lost
+
+    def _link_lost(self, now_ns: int) -> str | None:
+        """The link-loss rule (false-alarm bound at 20 % loss: see ``_BLIND_FACTOR``'s comment).
+
+        Lost if (a) neither a valid telemetry message nor a HEARTBEAT arrived for the bound
+        (``link_timeout_s`` once offboard was started, ``preflight_link_timeout_s`` before): the
+        link is dead; or (b) a position was accepted once but none for ``_BLIND_FACTOR`` times
+        the bound (the companion is blind: stream stopped, or every sample rejected)."""
         bound = self.link_timeout_s if self._ever_offboard else self.preflight_link_timeout_s
-        if silence > bound:
-            return f"link_lost: no telemetry from the vehicle for {silence:.1f} s"
-        if not self._connected:
-            return "link_lost: MAVSDK reports the vehicle disconnected (no HEARTBEAT for 3 s)"
-        return self._offboard_lost
+        tel = (now_ns - self._valid_rx_ns) * 1e-9
+        hb = (now_ns - self._hb_rx_ns) * 1e-9
+        if tel > bound and hb > bound:
+            return (
+                f"link_lost: no valid telemetry for {tel:.1f} s and no HEARTBEAT for {hb:.1f} s"
+            )
+        if self._pos_rx_ns:
+            pos = (now_ns - self._pos_rx_ns) * 1e-9
+            if pos > _BLIND_FACTOR * bound:
+                return f"link_lost: no valid position telemetry for {pos:.1f} s"
+        return None
 
     def events(self) -> list[str]:
         """Drain the link's events since the last call."""
