@@ -117,10 +117,12 @@ def test_liveliness_loss_marks_lost_even_if_recent():
 
 
 def test_views_cover_watched_ids_and_exclude_self():
-    t = _table()
-    t.offer(5, _enc(5, 1), rx_ns=0)  # an unwatched agent heard anyway
+    t = _table(known_ids=(1, 2, 3, 4, 5))
+    t.offer(5, _enc(5, 1), rx_ns=0)  # an unwatched mission agent heard anyway
     t.offer(1, _enc(1, 1), rx_ns=0)  # own id
+    assert not t.offer(9, _enc(9, 1), rx_ns=0)  # not in the mission: ignored
     assert set(t.views(now_ns=0)) == {2, 3, 4, 5}
+    assert t.counters()["ignored_unknown"] == 1
 
 
 def test_relative_positions_rows_in_spec_order_with_nan_for_unusable():

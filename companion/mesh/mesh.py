@@ -270,12 +270,18 @@ def install_signal_handlers() -> None:
 class Mesh:
     """One companion's Zenoh mesh. Context manager; thread-safe; callbacks never raise.
 
-    ``watch_ids``: agents whose states are subscribed (own id ignored). ``cfg.agent_id`` 0 =
+    ``watch_ids``: agents whose states are subscribed (own id ignored). ``known_ids``: every
+    agent of the mission (default ``watch_ids`` and the own id): liveliness tokens and samples
+    of other ids are ignored and counted (``ignored_tokens``, ``ignored_unknown``), so a
+    foreign node cannot grow the table or slow a lookup (see :mod:`companion.mesh.table` for
+    the sequence rule and what remains possible without authentication). ``cfg.agent_id`` 0 =
     operator: no state publisher, no liveliness token, but commands can be sent and liveliness
     observed.
     """
 
-    def __init__(self, cfg: MeshConfig, watch_ids: Iterable[int]) -> None:
+    def __init__(
+        self, cfg: MeshConfig, watch_ids: Iterable[int], known_ids: Iterable[int] | None = None
+    ) -> None:
         self.cfg = cfg
         self.agent_id = cfg.agent_id
         self.watch_ids = tuple(
@@ -286,6 +292,7 @@ class Mesh:
             own_id=cfg.agent_id or None,
             stale_after_ns=cfg.stale_after_ms * 1_000_000,
             lost_after_ns=cfg.lost_after_ms * 1_000_000,
+            known_ids=known_ids,
         )
         self._lock = threading.Lock()
         self._poll_lock = threading.Lock()  # serialises command polling (dedupe state)
@@ -365,16 +372,17 @@ class Mesh:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
             last = str(sample.key_expr).rsplit("/", 1)[-1]
-            aid = int(last)
-            if aid <= 0:
+            aid = int(last) if last.isdecimal() and len(last) <= 10 else 0
+            if aid <= 0:  # not an agent id (ids start at 1): counted as ignored
+                self.neighbours.set_alive(0, False)
                 return
             alive = sample.kind == zenoh.SampleKind.PUT
             now = time.monotonic_ns()
-            self.neighbours.set_alive(aid, alive, now)
-            if aid != self.agent_id:
+            known = self.neighbours.set_alive(aid, alive, now)
+            if known and aid != self.agent_id:
                 with self._lock:
                     self._alive_events.append((aid, alive, now))
-        except Exception:  # noqa: BLE001 - foreign tokens with non-integer ids are ignored
+        except Exception:  # noqa: BLE001 - a callback must never raise
             self._bump("callback_errors")
 
     def _bump(self, name: str, n: int = 1) -> None:
@@ -617,7 +625,7 @@ def send_operator_command(
     parse_command_name(cmd)  # ValueError before opening anything
     cfg = mesh_config_for(mission, None, base_port_override)
     ids = [int(a.id) for a in mission.agents]
-    with Mesh(cfg, watch_ids=()) as mesh:
+    with Mesh(cfg, watch_ids=(), known_ids=ids) as mesh:
         present = mesh.wait_for_peers(ids if target == 0 else [target], timeout_s)
         if present:
             mesh.send_command(cmd, target=target, repeats=repeats)

@@ -7,12 +7,35 @@ Clocks: ``rx_ns`` / ``now_ns`` are the receiver's ``time.monotonic_ns()`` (ages 
 two machines' clocks); ``t_ns`` inside a state is the sender's ``time.time_ns()`` and is used
 only to order samples and, on one host or with synced clocks, to measure latency.
 
-Ordering rule (per agent): a sample is accepted if it is the first one, or its ``seq`` is larger
-than the last accepted one. A sample whose ``seq`` is not larger is a *publisher restart* (and
-accepted, counted in ``publisher_restarts``) if the agent's liveliness token was lost since the
-last accepted sample, or if its sender time ``t_ns`` is later than the last accepted one (a
-restarted process starts again at seq 0 with a later clock); otherwise it is dropped as
-out-of-order (a duplicate or a reordered/replayed old sample).
+Ordering rule (per agent), designed so that no forged or replayed packet can lock a genuine
+publisher out for longer than ``resync_after_ns`` (default half of ``stale_after_ns``, so the
+genuine agent does not even turn stale). For a sample ``s`` after the last accepted one ``p``:
+
+1. **far future**: ``s.t_ns`` more than ``max_future_ns`` (2 s) after the receiver's wall clock
+   is dropped (``dropped_future``) before anything else: a maximal timestamp never enters.
+   (This asks the agents' clocks to agree within ``max_future_ns``: NTP or GNSS time.)
+2. **in sequence**: ``0 < s.seq - p.seq <= seq_window + seq_rate_hz * dt`` (``dt``: receive time
+   since ``p``; a genuine publisher cannot advance faster): accepted.
+3. **publisher restart** (``publisher_restarts``): ``s.seq <= p.seq`` and (the liveliness token
+   was lost since ``p``, or ``s.t_ns > p.t_ns``: a restarted process counts again from 1 with a
+   later clock).
+4. **resync** (``stream_resyncs``): nothing was accepted for ``resync_after_ns``: the sample is
+   accepted whatever its seq. This is the bounded recovery: a forged ``seq = 2^64-1`` packet
+   (or one far ahead in sequence, or claiming a near-future time) is superseded by the genuine
+   stream at most ``resync_after_ns`` after the last forged packet.
+5. otherwise dropped: ``dropped_out_of_order`` (not newer: a duplicate, a reordered or replayed
+   old sample) or ``dropped_seq_jump`` (ahead of the window: forged, or a stream not ours).
+
+Not authenticated: anyone who can publish on the mesh can still spoof an agent id with a
+plausible packet (seq + 1, time now), and a continuous spoofer keeps its phantom state in the
+table. Authentication (Zenoh TLS + access control) is the answer to that; this rule only
+guarantees that the genuine publisher recovers in bounded time once forged packets stop, and
+that a replayed old packet is never accepted while the genuine publisher is alive.
+
+Unknown ids: only ``known_ids`` (the mission's agents; default ``watch_ids`` and ``own_id``)
+have entries. Samples and liveliness tokens of any other id are counted (``ignored_unknown``,
+``ignored_tokens``) and dropped: memory and every lookup stay O(number of mission agents) whatever
+a foreign node declares.
 
 Classification (per agent, at ``now_ns``): UNKNOWN (no sample, token never lost), FRESH (age
 <= stale_after), STALE (age <= lost_after), LOST (older, or its liveliness token disappeared
@@ -40,6 +63,11 @@ COUNTER_NAMES = (
     "dropped_nonfinite",  # NaN/inf position or velocity
     "publisher_restarts",  # sequence reset accepted (see module docstring)
     "liveliness_lost",  # token disappearances of known agents
+    "dropped_future",  # sender time too far ahead of the receiver's wall clock
+    "dropped_seq_jump",  # seq ahead of the plausible window
+    "stream_resyncs",  # accepted after resync_after_ns without an accepted sample
+    "ignored_unknown",  # samples of ids not in the mission
+    "ignored_tokens",  # liveliness changes of ids not in the mission
 )
 
 _REASON_COUNTER = {
@@ -99,8 +127,11 @@ class _Entry:
 class NeighbourTable:
     """Latest sample per agent, thread-safe.
 
-    ``watch_ids``: agents whose views are always reported (UNKNOWN until heard); samples of
-    other agents are still kept. ``own_id``: this agent (its row in relative positions is 0).
+    ``watch_ids``: agents whose views are always reported (UNKNOWN until heard). ``own_id``:
+    this agent (its row in relative positions is 0). ``known_ids``: every id the table keeps
+    (default ``watch_ids`` plus ``own_id``); anything else is ignored and counted.
+    ``max_future_ns``, ``resync_after_ns`` (default ``stale_after_ns // 2``), ``seq_window``,
+    ``seq_rate_hz``: the ordering rule of the module docstring.
     """
 
     def __init__(
@@ -111,6 +142,11 @@ class NeighbourTable:
         lost_after_ns: int = 1_000_000_000,
         clock: Callable[[], int] = time.monotonic_ns,
         wall_clock: Callable[[], int] = time.time_ns,
+        known_ids: Iterable[int] | None = None,
+        max_future_ns: int = 2_000_000_000,
+        resync_after_ns: int | None = None,
+        seq_window: int = 1000,
+        seq_rate_hz: float = 1000.0,
     ) -> None:
         if stale_after_ns <= 0 or lost_after_ns < stale_after_ns:
             raise ValueError("need 0 < stale_after_ns <= lost_after_ns")
@@ -121,7 +157,18 @@ class NeighbourTable:
         self._clock = clock
         self._wall_clock = wall_clock
         self._lock = threading.Lock()
-        self._entries: dict[int, _Entry] = {i: _Entry() for i in self.watch_ids}
+        known = set(self.watch_ids if known_ids is None else (int(i) for i in known_ids))
+        known.update(self.watch_ids)
+        if own_id is not None:
+            known.add(int(own_id))
+        self.known_ids = frozenset(known)
+        self.max_future_ns = int(max_future_ns)
+        self.resync_after_ns = int(
+            stale_after_ns // 2 if resync_after_ns is None else resync_after_ns
+        )
+        self.seq_window = int(seq_window)
+        self.seq_rate_per_ns = float(seq_rate_hz) * 1e-9
+        self._entries: dict[int, _Entry] = {i: _Entry() for i in sorted(self.known_ids)}
         self._counters = dict.fromkeys(COUNTER_NAMES, 0)
         self.last_drop_reason: str | None = None
 
@@ -170,17 +217,14 @@ class NeighbourTable:
                 self._counters["received"] += 1
             e = self._entries.get(s.agent_id)
             if e is None:
-                e = self._entries[s.agent_id] = _Entry()
-            prev = e.state
-            if prev is not None and s.seq <= prev.seq:
-                if e.reset_pending or s.t_ns > prev.t_ns:
-                    self._counters["publisher_restarts"] += 1
-                else:
-                    self._counters["dropped_out_of_order"] += 1
-                    self.last_drop_reason = (
-                        f"out_of_order: agent {s.agent_id} seq {s.seq} <= {prev.seq}"
-                    )
-                    return False
+                self._counters["ignored_unknown"] += 1
+                self.last_drop_reason = f"unknown: agent {s.agent_id} is not in the mission"
+                return False
+            why = self._order(e, s, rx_ns, rx_wall_ns)
+            if why is not None:
+                self._counters[why] += 1
+                self.last_drop_reason = f"{why}: agent {s.agent_id} seq {s.seq} t_ns {s.t_ns}"
+                return False
             e.state = s
             e.rx_ns = rx_ns
             e.rx_wall_ns = rx_wall_ns
@@ -188,13 +232,35 @@ class NeighbourTable:
             self._counters["accepted"] += 1
             return True
 
-    def set_alive(self, agent_id: int, alive: bool, now_ns: int | None = None) -> None:
-        """Record a liveliness token appearing (True) or disappearing (False) for ``agent_id``."""
+    def _order(self, e: _Entry, s: AgentState, rx_ns: int, rx_wall_ns: int) -> str | None:
+        """The ordering rule (module docstring): None to accept, else the drop counter name."""
+        if s.t_ns - rx_wall_ns > self.max_future_ns:
+            return "dropped_future"
+        prev = e.state
+        if prev is None or e.rx_ns is None:
+            return None
+        dt = max(0, rx_ns - e.rx_ns)
+        ahead = s.seq - prev.seq
+        if 0 < ahead <= self.seq_window + self.seq_rate_per_ns * dt:
+            return None
+        if ahead <= 0 and (e.reset_pending or s.t_ns > prev.t_ns):
+            self._counters["publisher_restarts"] += 1
+            return None
+        if dt >= self.resync_after_ns:
+            self._counters["stream_resyncs"] += 1
+            return None
+        return "dropped_out_of_order" if ahead <= 0 else "dropped_seq_jump"
+
+    def set_alive(self, agent_id: int, alive: bool, now_ns: int | None = None) -> bool:
+        """Record a liveliness token appearing (True) or disappearing (False) for ``agent_id``.
+
+        Returns False (and counts ``ignored_tokens``) for an id not in ``known_ids``."""
         now_ns = self._clock() if now_ns is None else now_ns
         with self._lock:
             e = self._entries.get(agent_id)
             if e is None:
-                e = self._entries[agent_id] = _Entry()
+                self._counters["ignored_tokens"] += 1
+                return False
             if alive:
                 e.alive = True
             else:
@@ -203,6 +269,7 @@ class NeighbourTable:
                 e.alive = False
                 e.lost_at_ns = now_ns
                 e.reset_pending = True
+        return True
 
     # ---- reading -------------------------------------------------------------------------
 
