@@ -11,6 +11,12 @@ watching every other agent. Measured in each agent over ``--duration`` s after a
 - CPU: process time / wall time over the window (% of one core), the ``publish()`` call time.
 
 Usage: ``python benchmarks/bench_mesh.py [--agents 4] [--rate 50] [--duration 20]``
+
+``--flood K`` instead measures the table lookup a control step makes (``Mesh.table()`` plus
+``relative_positions``) in one process: agent 1 and agent 2 on real Zenoh sessions (loopback,
+ports ``--base-port`` + 0..2), and an attacker session that declares K foreign liveliness tokens
+and puts forged ``seq = 2^64-1`` states for agent 2; then the same lookup on an in-process
+table that keeps every id it hears (what the table did before it was bounded to the mission).
 """
 
 from __future__ import annotations
@@ -125,6 +131,98 @@ def worker(args: argparse.Namespace) -> None:
     )
 
 
+def _lookup_us(fn, n: int = 2000) -> tuple[float, float]:
+    xs = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        xs.append((time.perf_counter() - t0) * 1e6)
+    return _pct(xs, 50), _pct(xs, 99)
+
+
+def flood(args: argparse.Namespace) -> int:
+    """The ``--flood K`` measurement (see the module docstring)."""
+    import zenoh
+
+    from companion.mesh import Mesh, MeshConfig, NeighbourTable
+    from companion.mesh.messages import AgentState, encode_state
+    from companion.status import Health, Phase
+
+    bp = args.base_port
+
+    def cfg(aid: int, listen: int, connect: int) -> MeshConfig:
+        return MeshConfig(prefix="bench", mission="flood", agent_id=aid,
+                          listen=[f"tcp/127.0.0.1:{listen}"],
+                          connect=[f"tcp/127.0.0.1:{connect}"])
+
+    k = args.flood
+    ids = [1, 2]
+    with Mesh(cfg(1, bp, bp + 1), [2], known_ids=ids) as m1, \
+            Mesh(cfg(2, bp + 1, bp), [1], known_ids=ids) as m2:
+        m1.wait_for_peers([2], 10.0)
+        conf = {"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{bp + 2}"]},
+                "connect": {"endpoints": [f"tcp/127.0.0.1:{bp}"]},
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
+        att = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+        stop = [False]
+
+        def publish() -> None:
+            while not stop[0]:
+                m2.publish(m2.next_state([1.0, 0.0, 5.0], [0.0] * 3, Phase.FORMATION,
+                                         Health.NONE))
+                time.sleep(0.02)
+
+        import threading
+
+        th = threading.Thread(target=publish, daemon=True)
+        th.start()
+        try:
+            time.sleep(0.5)
+            base_p50, base_p99 = _lookup_us(
+                lambda: (m1.table(), m1.relative_positions([0.0, 0.0, 5.0], ids)))
+            t0 = time.perf_counter()
+            toks = [att.liveliness().declare_token(f"bench/flood/alive/{1000 + i}")
+                    for i in range(k)]
+            forged = encode_state(AgentState(2, 2**64 - 1, 2**63 - 1, (50.0, 0, 0), (0, 0, 0),
+                                             Phase.FORMATION, Health.NONE))
+            for _ in range(3):
+                att.put("bench/flood/agent/2/state", forged)
+            deadline = time.monotonic() + 60.0
+            while m1.counters["ignored_tokens"] < k and time.monotonic() < deadline:
+                time.sleep(0.05)
+            t_decl = time.perf_counter() - t0
+            before, t_before = m1.counters["accepted"], time.monotonic()
+            p50, p99 = _lookup_us(
+                lambda: (m1.table(), m1.relative_positions([0.0, 0.0, 5.0], ids)))
+            time.sleep(0.5)
+            c = m1.counters
+            accepted = c["accepted"] - before
+            window_s = time.monotonic() - t_before
+            for t in toks:
+                t.undeclare()
+        finally:
+            stop[0] = True
+            th.join(1.0)
+            att.close()
+    # the table that keeps every id it hears (the pre-bound behaviour), in-process
+    big = NeighbourTable((2,), own_id=1, known_ids=range(1, 1000 + k))
+    for i in range(k):
+        big.set_alive(1000 + i, True)
+    ub50, ub99 = _lookup_us(lambda: (big.views(), big.relative_positions([0.0] * 3, ids)),
+                            max(20, min(200, 400_000 // max(k, 1))))
+    print(f"bench_mesh --flood {k}: lookup = Mesh.table() + relative_positions (2 agents)")
+    print(f"  no foreign tokens:        p50 {base_p50:.1f} us  p99 {base_p99:.1f} us")
+    print(f"  {k} foreign tokens (ignored {c['ignored_tokens']}, table entries "
+          f"{len(m1.neighbours.views())}): p50 {p50:.1f} us  p99 {p99:.1f} us; "
+          f"tokens seen in {t_decl:.2f} s")
+    print(f"  forged seq=2^64-1 packets: dropped_future {c['dropped_future']}; genuine samples "
+          f"of agent 2 accepted afterwards: {accepted} in {window_s:.2f} s "
+          f"({accepted / window_s:.0f} Hz of 50)")
+    print(f"  unbounded table keeping all {k} ids (old behaviour): p50 {ub50:.1f} us  "
+          f"p99 {ub99:.1f} us")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agents", type=int, default=4)
@@ -136,6 +234,8 @@ def main() -> int:
                     help="pure-Python work per tick in each agent's loop (GIL contention)")
     ap.add_argument("--switch-interval-ms", type=float, default=0.0,
                     help="sys.setswitchinterval in the agents (0 = Python default 5 ms)")
+    ap.add_argument("--flood", type=int, default=0, metavar="K",
+                    help="measure the table lookup with K foreign liveliness tokens instead")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--index", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--start-at", type=float, default=0.0, help=argparse.SUPPRESS)
@@ -143,6 +243,8 @@ def main() -> int:
     if args.worker:
         worker(args)
         return 0
+    if args.flood:
+        return flood(args)
 
     start_at = time.time() + 3.0
     env = dict(os.environ, PYTHONPATH=str(REPO))
