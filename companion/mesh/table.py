@@ -30,7 +30,9 @@ Not authenticated: anyone who can publish on the mesh can still spoof an agent i
 plausible packet (seq + 1, time now), and a continuous spoofer keeps its phantom state in the
 table. Authentication (Zenoh TLS + access control) is the answer to that; this rule only
 guarantees that the genuine publisher recovers in bounded time once forged packets stop, and
-that a replayed old packet is never accepted while the genuine publisher is alive.
+that a replayed old packet is not accepted while the genuine publisher is alive (one exception:
+just after the publisher restarted, a replayed pre-restart packet whose seq is within the window
+ahead of the new count is taken, and the next genuine sample supersedes it by rule 3).
 
 Unknown ids: only ``known_ids`` (the mission's agents; default ``watch_ids`` and ``own_id``)
 have entries. Samples and liveliness tokens of any other id are counted (``ignored_unknown``,

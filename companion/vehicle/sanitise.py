@@ -199,8 +199,8 @@ class OffsetEstimator:
     reseed_m: float = 2.0
     confirm: int = 3
     counters: dict[str, int] = field(default_factory=dict)
-    value: np.ndarray | None = None
-    _cand: list[np.ndarray] = field(default_factory=list)
+    value: np.ndarray | None = field(default=None, init=False)
+    _cand: list[np.ndarray] = field(default_factory=list, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.counters.setdefault("offset_outliers", 0)
