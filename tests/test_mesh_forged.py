@@ -8,6 +8,7 @@ loopback (ports 19350-19359, multicast scouting off): an attacker session inject
 from __future__ import annotations
 
 import json
+import threading
 import time
 
 import numpy as np
@@ -154,19 +155,29 @@ def _attacker() -> zenoh.Session:
     return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
 
 
-def _publish_for(mesh: Mesh, seconds: float) -> None:
-    t_end = time.monotonic() + seconds
-    while time.monotonic() < t_end:
-        mesh.publish(mesh.next_state((1.0, 2.0, 3.0), (0.0, 0.0, 0.0), Phase.FORMATION,
-                                     Health.NONE))
-        time.sleep(0.02)
+class Publisher(threading.Thread):
+    """The genuine agent 2: its state at 50 Hz until stopped (bounded by ``max_s``)."""
+
+    def __init__(self, mesh: Mesh, max_s: float = 60.0) -> None:
+        super().__init__(name="agent-2", daemon=True)
+        self.mesh, self.max_s = mesh, max_s
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        t_end = time.monotonic() + self.max_s
+        while not self.stop.is_set() and time.monotonic() < t_end:
+            self.mesh.publish(self.mesh.next_state((1.0, 2.0, 3.0), (0.0, 0.0, 0.0),
+                                                   Phase.FORMATION, Health.NONE))
+            time.sleep(0.02)
 
 
 def test_zenoh_forged_max_seq_and_token_flood_do_not_blind_agent_1() -> None:
     with Mesh(_cfg(1, PORT_1, [PORT_2]), [2], known_ids=(1, 2)) as m1, \
             Mesh(_cfg(2, PORT_2, [PORT_1]), [1], known_ids=(1, 2)) as m2:
         assert m1.wait_for_peers([2], 10.0) == {2}
-        _publish_for(m2, 0.5)
+        pub = Publisher(m2)
+        pub.start()
+        time.sleep(0.5)
         assert m1.table()[2].status == PeerStatus.FRESH
         att = _attacker()
         tokens = []
@@ -189,7 +200,7 @@ def test_zenoh_forged_max_seq_and_token_flood_do_not_blind_agent_1() -> None:
                 assert time.monotonic() < deadline, m1.counters
                 time.sleep(0.05)
             before = m1.counters["accepted"]
-            _publish_for(m2, 1.0)
+            time.sleep(1.0)
             c = m1.counters
             assert c["dropped_future"] == 3 and c["dropped_seq_jump"] == 3, c
             assert c["accepted"] - before >= 40, c  # ~50 genuine samples in 1 s, all taken
@@ -202,6 +213,8 @@ def test_zenoh_forged_max_seq_and_token_flood_do_not_blind_agent_1() -> None:
             assert m1.alive() == {2}
             assert all(aid == 2 for aid, _, _ in m1.poll_liveliness_events())
         finally:
+            pub.stop.set()
+            pub.join(2.0)
             for tok in tokens:
                 tok.undeclare()
             att.close()
