@@ -81,10 +81,11 @@ def test_offset_estimator_skips_one_outlier_and_reseeds_on_a_confirmed_step() ->
 
 
 def test_plausibility_from_mission_uses_limits() -> None:
-    m = NS(limits=NS(max_speed_mps=5.0, max_accel_mps2=6.0, geofence_radius_m=300.0))
+    m = NS(limits=NS(max_speed_mps=10.0, max_accel_mps2=8.0, geofence_radius_m=300.0))
     p = Plausibility.from_mission(m)
-    assert p.max_speed_mps == 5.0 and p.max_accel_mps2 == 6.0 and p.max_range_m == 3000.0
-    assert p.v_max == 15.0
+    assert p.max_speed_mps == 10.0 and p.max_accel_mps2 == 8.0 and p.max_range_m == 3000.0
+    assert p.v_max == 30.0 and p.a_max == 24.0
+    assert Plausibility(max_speed_mps=3.0).v_max == 20.0  # the floor
 
 
 # --------------------------------------------------------------------------- the link itself

@@ -76,14 +76,15 @@ class Plausibility:
 
     @property
     def v_max(self) -> float:
-        """Speed bound (m/s) with the margin, at least 10 m/s (any multirotor's EKF reset or
-        a vehicle pushed by wind may move faster than the mission's own limit)."""
-        return max(10.0, self.max_speed_mps * self.margin)
+        """Speed bound (m/s) with the margin, at least 20 m/s (a vehicle pushed by wind, or
+        falling after a failure, moves faster than the mission's own limit: its telemetry must
+        still be believed)."""
+        return max(20.0, self.max_speed_mps * self.margin)
 
     @property
     def a_max(self) -> float:
-        """Acceleration bound (m/s^2) with the margin, at least 10 m/s^2."""
-        return max(10.0, self.max_accel_mps2 * self.margin)
+        """Acceleration bound (m/s^2) with the margin, at least 20 m/s^2 (2 g)."""
+        return max(20.0, self.max_accel_mps2 * self.margin)
 
     def jump_bound_m(self, dt_s: float) -> float:
         """Largest plausible position change (m) in ``dt_s`` seconds."""
