@@ -79,6 +79,8 @@ class MeshConfig:
     turns multicast scouting with peer autoconnect on, on that interface (field).
     ``lease_ms``: link lease; a frozen peer or dead link is declared gone after about this.
     ``stale_after_ms`` / ``lost_after_ms``: neighbour table classification thresholds.
+    ``max_future_ms``: a state whose sender time is further ahead of this host's wall clock is
+    dropped (the agents' clocks must agree within it: NTP or GNSS time).
     """
 
     prefix: str
@@ -93,6 +95,7 @@ class MeshConfig:
     lost_after_ms: int = 1000
     scouting_delay_ms: int = 50
     timestamping: bool = False
+    max_future_ms: int = 2000
 
     def __post_init__(self) -> None:
         for chunk in self.prefix.split("/"):
@@ -106,6 +109,8 @@ class MeshConfig:
             raise ValueError("lease_ms must be > 0")
         if not 0 < self.stale_after_ms <= self.lost_after_ms:
             raise ValueError("need 0 < stale_after_ms <= lost_after_ms")
+        if self.max_future_ms <= 0:
+            raise ValueError("max_future_ms must be > 0")
 
     # key expressions
     @property
@@ -293,6 +298,7 @@ class Mesh:
             stale_after_ns=cfg.stale_after_ms * 1_000_000,
             lost_after_ns=cfg.lost_after_ms * 1_000_000,
             known_ids=known_ids,
+            max_future_ns=cfg.max_future_ms * 1_000_000,
         )
         self._lock = threading.Lock()
         self._poll_lock = threading.Lock()  # serialises command polling (dedupe state)
