@@ -12,7 +12,8 @@ CONNECT          ``connect_ok`` event                   phases.connect_timeout_s
 WAIT_HEALTHY     ``healthy`` flag                       phases.healthy_timeout_s   ABORTED (fail)
 ARM              ``armed`` flag                         ``ARM_TIMEOUT_S``          ABORTED (fail)
 TAKEOFF          ``at_takeoff_alt`` flag                phases.takeoff_timeout_s   LAND (fail)
-GOTO_START       ``at_start`` for start_settle_s        phases.takeoff_timeout_s   LAND (fail)
+GOTO_START       ``near_start`` for start_settle_s,     phases.takeoff_timeout_s   LAND (fail)
+                 then ``at_start``
 READY            every peer READY, FORMATION or HOLD    phases.barrier_timeout_s   LAND (fail)
 FORMATION        every agent CONVERGED (-> HOLD)        mission.duration_s         LAND (fail)
 HOLD             converged continuously for hold_s      mission.duration_s         LAND (fail)
@@ -148,6 +149,7 @@ class PhaseInputs:
     landed: bool = False
     at_takeoff_alt: bool = False
     at_start: bool = False
+    near_start: bool = False  # within the start tolerance (position only: the settle clock)
     peer_phases: Mapping[int, Phase] = field(default_factory=dict)
     converged: Mapping[int, bool] = field(default_factory=dict)
     events: tuple[str, ...] = ()
@@ -319,17 +321,19 @@ class PhaseMachine:
             elif "takeoff_failed" in ev or elapsed > to.takeoff_s:
                 self._land(t, False, "take-off failed or timed out", x.armed, x.in_air)
         elif ph == Phase.GOTO_START:
-            if not x.at_start:
-                self._at_start_since = None
+            if not (x.near_start or x.at_start):
+                self._at_start_since = None  # left the start point: the settle clock restarts
+            elif self._at_start_since is None:
+                self._at_start_since = t
             if "offboard_failed" in ev:
                 self._land(t, False, "offboard start refused", x.armed, x.in_air, descend=False)
-            elif x.at_start:
+            elif x.at_start and self._at_start_since is not None \
+                    and t - self._at_start_since >= to.start_settle_s:
                 # settled at the start (not just passing through it): the formation then
-                # starts from rest, with the observer's bias estimate warm
-                if self._at_start_since is None:
-                    self._at_start_since = t
-                if t - self._at_start_since >= to.start_settle_s:
-                    self._go(Phase.READY, t)
+                # starts from rest, with the observer's bias estimate warm. The clock runs on
+                # the position alone (an EKF's velocity noise flickers the speed test: PX4
+                # EKF2 0.3-0.4 m/s RMS); the speed must be low at the step that ends it
+                self._go(Phase.READY, t)
             elif elapsed > to.takeoff_s:
                 why = "start point not reached within takeoff_timeout_s"
                 self._land(t, False, why, True, True)

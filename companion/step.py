@@ -485,13 +485,11 @@ def decide(cfg: StepConfig, state: StepState, obs: Observation) -> Decision:
     converged[cfg.agent_id] = own_conv
 
     # phases
-    at_start = False
+    at_start = near_start = False
     at_alt = False
     if pos is not None:
-        at_start = bool(
-            np.linalg.norm(pos - cfg.start_m) <= cfg.start_tolerance_m
-            and np.linalg.norm(vel) <= AT_START_MAX_SPEED_MPS
-        )
+        near_start = bool(np.linalg.norm(pos - cfg.start_m) <= cfg.start_tolerance_m)
+        at_start = near_start and bool(np.linalg.norm(vel) <= AT_START_MAX_SPEED_MPS)
         climb = cfg.takeoff_z_m - cfg.spawn_m[2]
         at_alt = bool(pos[2] >= cfg.takeoff_z_m - max(0.3, 0.2 * climb))
     events, state.events = tuple(state.events), []
@@ -504,6 +502,7 @@ def decide(cfg: StepConfig, state: StepState, obs: Observation) -> Decision:
             landed=obs.landed,
             at_takeoff_alt=at_alt,
             at_start=at_start,
+            near_start=near_start,
             peer_phases=obs.peer_phases,
             converged=converged,
             events=events,

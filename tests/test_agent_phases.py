@@ -45,8 +45,9 @@ def _air(t: float, peers: dict, conv: dict | None = None, **kw) -> PhaseInputs:
 
 
 def test_settle_at_the_start_point_before_ready():
-    """READY only after start_settle_s continuously at the start point: passing through it
-    does not count, and leaving it restarts the clock."""
+    """READY only after start_settle_s continuously near the start point: passing through it
+    does not count, leaving it restarts the clock, a noisy speed test does not (the speed
+    must only be low at the step that ends the settling)."""
     m = PhaseMachine(1, (1, *PEERS), PhaseTimeouts(**{**TO.__dict__, "start_settle_s": 2.0}))
     m.step(PhaseInputs(t_s=0.0))
     m.step(PhaseInputs(t_s=0.5, events=("connect_ok",)))
@@ -54,11 +55,14 @@ def test_settle_at_the_start_point_before_ready():
     m.step(PhaseInputs(t_s=1.5, healthy=True, armed=True))
     s = m.step(PhaseInputs(t_s=2.0, armed=True, in_air=True, at_takeoff_alt=True))
     assert s.phase == Phase.GOTO_START
-    assert m.step(_air(3.0, {}, at_start=True)).phase == Phase.GOTO_START
-    assert m.step(_air(4.0, {}, at_start=False)).phase == Phase.GOTO_START  # moved off it
-    assert m.step(_air(4.5, {}, at_start=True)).phase == Phase.GOTO_START
-    assert m.step(_air(6.4, {}, at_start=True)).phase == Phase.GOTO_START  # 1.9 s
-    assert m.step(_air(6.5, {}, at_start=True)).phase == Phase.READY  # 2.0 s settled
+    near = {"near_start": True}
+    assert m.step(_air(3.0, {}, at_start=True, **near)).phase == Phase.GOTO_START
+    assert m.step(_air(4.0, {})).phase == Phase.GOTO_START  # moved off it: clock restarts
+    assert m.step(_air(4.5, {}, at_start=True, **near)).phase == Phase.GOTO_START
+    assert m.step(_air(5.5, {}, **near)).phase == Phase.GOTO_START  # speed noise: still near
+    assert m.step(_air(6.4, {}, at_start=True, **near)).phase == Phase.GOTO_START  # 1.9 s
+    assert m.step(_air(6.5, {}, **near)).phase == Phase.GOTO_START  # 2 s but too fast now
+    assert m.step(_air(6.52, {}, at_start=True, **near)).phase == Phase.READY  # settled
 
 
 def test_nominal_mission_completes_ok():
