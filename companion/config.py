@@ -30,7 +30,7 @@ import re
 import tomllib
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import (
     BaseModel,
@@ -50,6 +50,20 @@ DEFAULT_START_ALT_M = 3.0
 DEFAULT_GRID_SPACING_M = 2.5
 MIN_SPAWN_SEPARATION_M = 2.0
 MIN_SAFE_START_ALT_M = 2.0
+
+#: Bound on every coordinate of a mission file (start, spawn, shape, anchor_point), metres from
+#: the origin: larger numbers are refused at load (their squares overflow the distance and volume
+#: arithmetic; docs/missions.md "Number ranges").
+MAX_COORD_M = 1.0e6
+#: Bound on |volume_m3| of an explicit volume tuple (a tetrahedron on coordinates within
+#: MAX_COORD_M is below 1.2e18 m^3).
+MAX_VOLUME_M3 = 1.0e18
+#: Mission files larger than this are refused before parsing (a 1000-agent mission is ~0.2 MB).
+MAX_FILE_BYTES = 4_000_000
+#: Arrays/inline tables nested deeper than this are refused before parsing (a mission needs 2).
+MAX_TOML_NESTING = 16
+
+Coord = Annotated[float, Field(ge=-MAX_COORD_M, le=MAX_COORD_M)]
 
 _NAME_RE = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 _PREFIX_RE = r"^[A-Za-z0-9][A-Za-z0-9_.-]*(/[A-Za-z0-9][A-Za-z0-9_.-]*)*$"
@@ -114,7 +128,7 @@ class ControllerSection(_Section):
     bias_limit_mps2: float = Field(1.0, ge=0.0, le=10.0)
     anchor: Literal["centroid", "none"] = "centroid"
     k_anchor: float = Field(0.2, ge=0.0, le=10.0, description="anchor stiffness, 1/s^2")
-    anchor_point: list[float] | None = _vec3()
+    anchor_point: list[Coord] | None = _vec3()
 
 
 class LimitsSection(_Section):
@@ -159,7 +173,7 @@ class PhasesSection(_Section):
 
 
 class MotionSection(_Section):
-    velocity_mps: list[float] = _vec3([0.0, 0.0, 0.0])
+    velocity_mps: list[Coord] = _vec3([0.0, 0.0, 0.0])
 
 
 class TransportSection(_Section):
@@ -216,8 +230,8 @@ class AgentConfig(_Section):
 
     id: int = Field(ge=1, le=1_000_000)
     diameter_m: float = Field(0.5, gt=0.0, le=10.0)
-    start: list[float] | None = _vec3()
-    spawn: list[float] | None = _vec3()
+    start: list[Coord] | None = _vec3()
+    spawn: list[Coord] | None = _vec3()
     mavlink: str = ""
 
     @field_validator("mavlink")
@@ -235,7 +249,7 @@ class EdgeTable(_Section):
 
 class VolumeTable(_Section):
     agents: list[int] = Field(min_length=4, max_length=4)
-    volume_m3: float
+    volume_m3: float = Field(ge=-MAX_VOLUME_M3, le=MAX_VOLUME_M3)
 
 
 class FormationSection(_Section):
@@ -247,7 +261,7 @@ class FormationSection(_Section):
     a list of ``{agents = [...], volume_m3 = alpha}`` tables (without ``shape``).
     """
 
-    shape: dict[str, list[float]] | None = None
+    shape: dict[str, list[Coord]] | None = None
     edges: Any = "all"
     volumes: Any = "auto"
 
@@ -724,6 +738,11 @@ def load_mission(path: str | Path) -> Mission:
     """
     p = Path(path)
     try:
+        if p.is_file() and p.stat().st_size > MAX_FILE_BYTES:
+            raise UserError(
+                f"{p}: the file is {p.stat().st_size} bytes, above the {MAX_FILE_BYTES} byte "
+                "limit of a mission file; give a mission .toml file"
+            )
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise UserError(f"{p}: file not found; check the mission file path") from None
@@ -735,9 +754,24 @@ def load_mission(path: str | Path) -> Mission:
 
 
 def parse_mission(text: str, source: str | Path = "<mission>") -> Mission:
-    """Parse mission TOML ``text``; ``source`` names it in error messages."""
+    """Parse mission TOML ``text``; ``source`` names it in error messages.
+
+    Arrays or inline tables nested deeper than :data:`MAX_TOML_NESTING` are refused before
+    parsing (the TOML parser recurses per level), as is text above :data:`MAX_FILE_BYTES`.
+    """
+    if len(text) > MAX_FILE_BYTES:
+        raise UserError(
+            f"{source}: the text is {len(text)} characters, above the {MAX_FILE_BYTES} limit "
+            "of a mission file; give a mission .toml file"
+        )
+    _check_nesting(text, source)
     try:
         data = tomllib.loads(text)
+    except RecursionError:
+        raise UserError(
+            f"{source}: arrays or inline tables are nested too deep to parse; a mission needs "
+            f"at most 2 levels (e.g. edges = [[1, 2]]), nest at most {MAX_TOML_NESTING}"
+        ) from None
     except tomllib.TOMLDecodeError as exc:
         msg = str(exc)
         m = re.search(r"\(at line (\d+), column (\d+)\)", msg)
@@ -750,8 +784,48 @@ def parse_mission(text: str, source: str | Path = "<mission>") -> Mission:
     return mission_from_dict(data, source)
 
 
+_OPENERS = re.compile(r"(?:[\[{][ \t\r\n]*){" + str(MAX_TOML_NESTING + 1) + ",}")
+
+
+def _check_nesting(text: str, source: str | Path) -> None:
+    """UserError naming the line of a run of more than MAX_TOML_NESTING opening brackets."""
+    m = _OPENERS.search(text)
+    if m is None:
+        return
+    line_no = text.count("\n", 0, m.start()) + 1
+    line = text[text.rfind("\n", 0, m.start()) + 1 : m.start()]
+    key = line.split("=", 1)[0].strip() if "=" in line else ""
+    field = f"`{key[:40]}`" if key else "a value"
+    raise UserError(
+        f"{source}: line {line_no}: {field} nests arrays or inline tables more than "
+        f"{MAX_TOML_NESTING} deep; a mission needs at most 2 levels (e.g. edges = [[1, 2]])"
+    )
+
+
+def _deep_path(data: Any, limit: int = MAX_TOML_NESTING) -> str | None:
+    """The dotted path of the first value nested deeper than ``limit`` (iterative), or None."""
+    stack: list[tuple[Any, tuple[Any, ...]]] = [(data, ())]
+    while stack:
+        value, loc = stack.pop()
+        if len(loc) > limit:
+            return _path_str(loc)
+        if isinstance(value, dict):
+            stack.extend((v, (*loc, k)) for k, v in value.items())
+        elif isinstance(value, list):
+            stack.extend((v, (*loc, i)) for i, v in enumerate(value))
+    return None
+
+
 def mission_from_dict(data: dict[str, Any], source: str | Path = "<mission>") -> Mission:
     """Validate a mission given as a dict (the parsed TOML); ``source`` names it in errors."""
+    if not isinstance(data, dict):
+        raise UserError(f"{source}: a mission is a TOML document (a table); see docs/missions.md")
+    deep = _deep_path(data)
+    if deep is not None:
+        raise UserError(
+            f"{source}: {deep}: nested more than {MAX_TOML_NESTING} levels deep; "
+            "a mission needs at most 2 levels (e.g. edges = [[1, 2]])"
+        )
     try:
         m = Mission.model_validate(data)
     except ValidationError as exc:
@@ -871,6 +945,9 @@ def _format_pydantic(exc: ValidationError, root: type[BaseModel] | None = None) 
               "less_than_equal": "<="}[typ]
         bound = next(iter(ctx.values()))
         line = f"{inp} is out of range; use a value {op} {bound:g}"
+        if loc and isinstance(loc[-1], int) and abs(bound) == MAX_COORD_M:
+            line = (f"{inp:g} m is out of range; coordinates are metres within "
+                    f"+-{MAX_COORD_M:g} of the origin")
         model = _model_at(loc[:-1], root)
         if model is not None and isinstance(loc[-1], str) and loc[-1] in model.model_fields:
             rng = _range_text(model.model_fields[loc[-1]], str(loc[-1]))

@@ -178,7 +178,9 @@ class FormationSpec:
 
         ``edges``: "all" (complete graph) or (id, id) pairs. ``volumes``: "auto" (a few
         non-degenerate tuples chosen so every agent is in one, preferring tuples whose six
-        pairs are all edges; sorted index order, sign taken from the shape) or ordered
+        pairs are all edges; sorted index order, sign taken from the shape; above
+        AUTO_ALL_SUBSETS_MAX_N agents only tuples of an agent and 3 of its AUTO_NEAREST
+        nearest target neighbours are considered) or ordered
         (id, id, id, id) tuples. ``repulsion_range_m``: None or 0 -> R_ij = the pair's distance
         in the shape; a float > 0 -> that R for every non-neighbour pair; or an (N, N) matrix.
         """
@@ -363,12 +365,39 @@ def _parse_tuples(ids: tuple[int, ...], items: list) -> list[tuple[int, int, int
     return out
 
 
+#: volumes="auto" enumerates every 4-agent subset up to this many agents (C(12, 4) = 495);
+#: above it, the candidates of each agent are the subsets of it and AUTO_NEAREST of its nearest
+#: target neighbours (C(AUTO_NEAREST, 3) per agent: O(N) candidates, bounded memory).
+AUTO_ALL_SUBSETS_MAX_N = 12
+AUTO_NEAREST = 6
+
+
+def _auto_candidates(shape: np.ndarray) -> np.ndarray:
+    """(C, 4) sorted index tuples volumes="auto" chooses from (see AUTO_ALL_SUBSETS_MAX_N)."""
+    n = len(shape)
+    if n <= AUTO_ALL_SUBSETS_MAX_N:
+        return np.array(list(itertools.combinations(range(n), 4)), int)
+    k = min(AUTO_NEAREST, n - 1)
+    d2 = np.einsum("ijk,ijk->ij", shape[:, None] - shape[None], shape[:, None] - shape[None])
+    np.fill_diagonal(d2, np.inf)
+    near = np.argsort(d2, axis=1, kind="stable")[:, :k]  # (N, k) nearest first
+    trip = np.array(list(itertools.combinations(range(k), 3)), int)  # (T, 3)
+    own = np.repeat(np.arange(n), len(trip))[:, None]
+    cand = np.hstack([own, near[:, trip].reshape(-1, 3)])
+    return np.unique(np.sort(cand, axis=1), axis=0)
+
+
 def _auto_volumes(shape: np.ndarray, adj: np.ndarray) -> list[tuple[int, int, int, int]]:
-    """Greedy choice of tuples covering every agent (see FormationSpec.from_shape)."""
+    """Greedy choice of tuples covering every agent (see FormationSpec.from_shape).
+
+    Candidates: every 4-subset for N <= AUTO_ALL_SUBSETS_MAX_N, else each agent with 3 of its
+    AUTO_NEAREST nearest target neighbours. Tuples whose six pairs are all edges first, then
+    by quality |alpha| / (regular tetrahedron on the longest pair); degenerate ones skipped.
+    """
     n = len(shape)
     if n < 4:
         return []
-    combos = np.array(list(itertools.combinations(range(n), 4)), int)
+    combos = _auto_candidates(shape)
     pts = shape[combos]  # (C, 4, 3)
     alpha = signed_volume(pts[:, 0], pts[:, 1], pts[:, 2], pts[:, 3])
     diff = pts[:, :, None, :] - pts[:, None, :, :]

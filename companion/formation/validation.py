@@ -32,6 +32,8 @@ SQRT3 = float(np.sqrt(3.0))
 #: residual / d_max^2) is below this fraction of the largest d_ij: tolerant of constraints
 #: typed with 4 significant digits, strict enough to catch real contradictions (2 mm at 2 m).
 REALISE_TOL = 1e-3
+#: A non-rigid formation's error suggests an edge; at most this many missing pairs are tried.
+HINT_PAIRS_MAX = 60
 
 
 @dataclass
@@ -66,37 +68,76 @@ def required_rank(n: int) -> int:
 
 def rigidity_matrix(spec: FormationSpec, x: np.ndarray, volumes: bool = True) -> np.ndarray:
     """Rows: d(r_e^2)/dx for every edge, and (optionally) d(alpha_s)/dx for every tuple."""
+    return _rigidity_sparse(spec, x, volumes).toarray()
+
+
+def _rigidity_sparse(spec: FormationSpec, x: np.ndarray, volumes: bool = True):  # noqa: ANN202
+    """:func:`rigidity_matrix` as a scipy.sparse CSR matrix (6 entries per edge row, 12 per
+    volume row): O(E + T) memory instead of O((E + T) N)."""
+    from scipy import sparse
+
     n = spec.n
-    rows = []
-    for i, j in spec.edges:
-        row = np.zeros((n, 3))
-        row[i] = x[i] - x[j]
-        row[j] = x[j] - x[i]
-        rows.append(row.ravel())
-    if volumes:
+    x = np.asarray(x, float)
+    e = np.asarray(spec.edges, int).reshape(-1, 2)
+    ne = len(e)
+    rows = [np.repeat(np.arange(ne), 6)]
+    cols = [(3 * e[:, [0, 0, 0, 1, 1, 1]] + np.array([0, 1, 2, 0, 1, 2])).ravel()]
+    dx = x[e[:, 0]] - x[e[:, 1]]
+    vals = [np.hstack([dx, -dx]).ravel()]
+    nrow = ne
+    if volumes and len(spec.volumes):
         from .volume import volume_gradients
 
-        for t in spec.volumes:
-            g = volume_gradients(*(x[v] for v in t))
-            row = np.zeros((n, 3))
-            for v, gv in zip(t, g, strict=True):
-                row[v] += gv
-            rows.append(row.ravel())
-    return np.array(rows).reshape(-1, 3 * n)
+        t = np.asarray(spec.volumes, int)
+        g = volume_gradients(*(x[t[:, v]] for v in range(4)))  # 4 x (T, 3)
+        nt = len(t)
+        rows.append(np.repeat(np.arange(ne, ne + nt), 12))
+        cols.append((3 * np.repeat(t, 3, axis=1) + np.tile([0, 1, 2], 4)).ravel())
+        vals.append(np.stack(g, axis=1).reshape(nt, 12).ravel())
+        nrow += nt
+    return sparse.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+        shape=(nrow, 3 * n),
+    )  # duplicate (row, col) entries (none here) would be summed
+
+
+#: rigidity matrices with more cells than this get their rank from the Gram matrix (below)
+DENSE_RANK_MAX_CELLS = 200_000
+#: with the Gram matrix, singular values below this fraction of the largest count as zero
+GRAM_RANK_RTOL = 1e-5
+
+
+def _rank(m, tol: float = 1e-8) -> int:  # noqa: ANN001
+    """Numerical rank of a sparse (R, C) rigidity matrix: singular values > ``tol`` (dense
+    SVD) when R C <= DENSE_RANK_MAX_CELLS, else the eigenvalues of the sparse Gram matrix
+    m^T m (C x C, O(nnz) to form): singular values above max(tol, GRAM_RANK_RTOL x the
+    largest) count (the Gram matrix resolves about 1.5e-7 x the largest, so the threshold
+    stays 60x above its rounding; generic configurations sit far above it)."""
+    r, c = m.shape
+    if r == 0 or c == 0:
+        return 0
+    if r * c <= DENSE_RANK_MAX_CELLS:
+        return int(np.linalg.matrix_rank(m.toarray(), tol=tol))
+    gram = np.asarray((m.T @ m).toarray())
+    w = np.linalg.eigvalsh(gram)
+    sv = np.sqrt(np.clip(w, 0.0, None))
+    return int(np.count_nonzero(sv > max(tol, GRAM_RANK_RTOL * float(sv.max()))))
 
 
 def _generic_rank(spec: FormationSpec, volumes: bool, extra: tuple[int, int] | None = None) -> int:
+    from scipy import sparse
+
     rng = np.random.default_rng(12345)
     best = 0
     for _ in range(3):
         x = rng.normal(size=(spec.n, 3))
-        m = rigidity_matrix(spec, x, volumes)
+        m = _rigidity_sparse(spec, x, volumes)
         if extra is not None:
             i, j = extra
             row = np.zeros((spec.n, 3))
             row[i], row[j] = x[i] - x[j], x[j] - x[i]
-            m = np.vstack([m, row.ravel()])
-        best = max(best, int(np.linalg.matrix_rank(m, tol=1e-8)) if m.size else 0)
+            m = sparse.vstack([m, sparse.csr_matrix(row.reshape(1, -1))]).tocsr()
+        best = max(best, _rank(m))
     return best
 
 
@@ -389,18 +430,30 @@ def _check_connectivity(spec: FormationSpec) -> _Findings:
 
 def _check_triangles(spec: FormationSpec) -> _Findings:
     """Triangle inequalities of every triangle of edges (A3); an error means no shape has
-    these distances."""
+    these distances. Vectorised over the third vertex: O(N^3) arithmetic, O(N^2) memory."""
     f = _Findings()
+    n = spec.n
     D = spec.desired_distance_m
-    for i, j, k in itertools.combinations(range(spec.n), 3):
-        if spec.is_edge[i, j] and spec.is_edge[j, k] and spec.is_edge[i, k]:
-            for (a, b), m in (((i, j), k), ((i, k), j), ((j, k), i)):
-                if D[a, b] > D[a, m] + D[m, b] + 1e-9:
-                    f.errors.append(
-                        f"edge {_lbl(spec, a, b)}: d = {D[a, b]:g} m exceeds "
-                        f"d{_lbl(spec, a, m)} + d{_lbl(spec, m, b)} = {D[a, m] + D[m, b]:g} m "
-                        "(triangle inequality): no shape has these distances; fix one of them"
-                    )
+    A = spec.is_edge
+    found: list[tuple[int, ...]] = []  # (i, j, k, pos, a, b, m)
+    upper = np.triu(A, 1)
+    for m in range(n):
+        bad = upper & A[:, m][:, None] & A[m, :][None, :]
+        if not bad.any():
+            continue
+        with np.errstate(invalid="ignore"):
+            bad &= D > D[:, m][:, None] + D[m, :][None, :] + 1e-9
+        for a, b in zip(*np.nonzero(bad), strict=True):
+            a, b = int(a), int(b)
+            i, j, k = sorted((a, b, m))
+            pos = [(i, j), (i, k), (j, k)].index((a, b))
+            found.append((i, j, k, pos, a, b, m))
+    for *_, a, b, m in sorted(found):
+        f.errors.append(
+            f"edge {_lbl(spec, a, b)}: d = {D[a, b]:g} m exceeds "
+            f"d{_lbl(spec, a, m)} + d{_lbl(spec, m, b)} = {D[a, m] + D[m, b]:g} m "
+            "(triangle inequality): no shape has these distances; fix one of them"
+        )
     return f
 
 
@@ -504,10 +557,15 @@ def _check_rigidity(
     rank_v = _generic_rank(spec, volumes=True)
     if rank_v < need:
         hint = ""
+        tried = 0
         for i, j in itertools.combinations(range(n), 2):
-            if not spec.is_edge[i, j] and _generic_rank(spec, True, (i, j)) > rank_v:
-                hint = f", e.g. {_lbl(spec, i, j)}"
+            if tried >= HINT_PAIRS_MAX:
                 break
+            if not spec.is_edge[i, j]:
+                tried += 1
+                if _generic_rank(spec, True, (i, j)) > rank_v:
+                    hint = f", e.g. {_lbl(spec, i, j)}"
+                    break
         f.errors.append(
             f"constraints not rigid in 3-D: rigidity matrix rank {rank_v} < 3N-6 = {need}, so "
             f"the shape can deform at zero cost; add edges{hint}"
@@ -520,7 +578,7 @@ def _check_rigidity(
             "(RECONSTRUCTION 5.2)"
         )
     if shape_enu_m is not None and n >= 3:
-        rk = int(np.linalg.matrix_rank(rigidity_matrix(spec, shape_enu_m), tol=1e-8))
+        rk = _rank(_rigidity_sparse(spec, shape_enu_m))
         if rk < need:
             f.warnings.append(
                 f"the target shape is not infinitesimally rigid (rank {rk} < {need}, e.g. "
