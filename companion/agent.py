@@ -89,8 +89,9 @@ class AgentMesh(Protocol):
                    health: Health) -> AgentState:
         """This agent's next state message (ENU m, m/s)."""
 
-    def publish(self, state: AgentState) -> None:
-        """Publish this agent's state; ValueError if not encodable."""
+    def publish(self, state: AgentState) -> bool | None:
+        """Publish this agent's state; ValueError if not encodable; False if it was not
+        handed to the network (counted and logged by the agent)."""
 
     def close(self) -> None:
         """Release the session (idempotent)."""
@@ -148,6 +149,8 @@ class Agent:
         self._stop_signal: str | None = None
         self.setpoints_sent = 0
         self._setpoint_errors = 0
+        self._publish_errors = 0
+        self._disarm_errors = 0
 
     @property
     def phase(self) -> Phase:
@@ -278,6 +281,8 @@ class Agent:
                 mesh=counters,
                 link=link_counters,
                 dropped_samples=sum(v for k, v in counters.items() if k.startswith("dropped_")),
+                publish_errors=self._publish_errors,
+                disarm_errors=self._disarm_errors,
             )
             self.log.close()
         return 0 if ok else 1
@@ -357,11 +362,7 @@ class Agent:
         for action in d.actions:
             self._spawn_action(action)
         if d.publish is not None:
-            p = d.publish
-            try:
-                mesh.publish(mesh.next_state(p.pos_m, p.vel_mps, p.phase, p.health))
-            except ValueError:
-                pass
+            self._publish_own(d.publish)
 
         u = d.setpoint_mps2
         if d.neutralise:
@@ -383,7 +384,7 @@ class Agent:
 
         if d.disarm:
             self._event(LogEvent.DISARM, "landed but still armed: disarming")
-            self._spawn(_quiet(link.disarm()))
+            self._spawn(self._disarm())
 
         if d.log_state is not None:
             compute_ms = (time.monotonic() - t0) * 1e3
@@ -392,9 +393,37 @@ class Agent:
             if d.final_publish is not None:
                 p = d.final_publish
                 for _ in range(p.repeats):
-                    mesh.publish(mesh.next_state(p.pos_m, p.vel_mps, p.phase, p.health))
+                    self._publish_own(p)
             return d.done
         return None
+
+
+    def _publish_own(self, p: Any) -> None:
+        """Publish the own state ``p`` (a Decision's publish); a failure (non-encodable state,
+        Zenoh put error) is counted in ``publish_errors`` and logged (1st, 10th, 100th...)."""
+        mesh = self._mesh
+        assert mesh is not None
+        why = ""
+        try:
+            if mesh.publish(mesh.next_state(p.pos_m, p.vel_mps, p.phase, p.health)) is False:
+                why = "Zenoh put failed or the session is closed"
+        except ValueError as e:
+            why = f"ValueError: {e}"
+        if why:
+            self._publish_errors += 1
+            if self._publish_errors in (1, 10, 100, 1000):
+                self._event(LogEvent.PUBLISH_ERROR,
+                            f"own state not published ({why}); {self._publish_errors} so far")
+
+    async def _disarm(self) -> None:
+        """Ask the vehicle to disarm; a failure is counted (``disarm_errors``) and logged."""
+        link = self._link
+        assert link is not None
+        try:
+            await asyncio.wait_for(link.disarm(), 5.0)
+        except Exception as e:  # noqa: BLE001 - counted and logged; the next step retries
+            self._disarm_errors += 1
+            self._event(LogEvent.DISARM_FAILED, f"{type(e).__name__}: {e}")
 
 
 async def _quiet(coro) -> None:

@@ -1,7 +1,9 @@
 """The companion's JSON-lines flight log: ``DIR/agent_<id>.jsonl``, one object per line.
 
 Every line is written with one ``write`` of a complete line followed by ``flush``, so a killed
-process leaves only complete lines behind (at most the line being written is lost). Line types
+process leaves only complete lines behind (at most the line being written is lost); every
+``event`` line (phase changes, faults) and the close are also fsynced, so a power cut or a
+kernel crash loses at most the state lines since the last event. Line types
 (every line has ``t``, UNIX time in s, and ``type``): ``start``, ``state``, ``event``, ``summary``
 (the last line on a clean exit). Field lists are in the contract (docs) and in the methods
 below. Non-finite floats are written as ``null`` (strict JSON).
@@ -144,10 +146,22 @@ class FlightLog:
             }
         )
 
+    def sync(self) -> None:
+        """Flush and fsync the file: what was written survives a power cut or a kernel crash."""
+        if self._fh is None:
+            return
+        self._fh.flush()
+        try:
+            os.fsync(self._fh.fileno())
+        except OSError:
+            pass
+
     def event(self, event: str, detail: str, phase: str) -> None:
-        """Something happened (phase change, failsafe, command...)."""
+        """Something happened (phase change, failsafe, command...); the line is fsynced
+        (events are rare: phase changes, faults; ``benchmarks/bench_flightlog.py``)."""
         self.event_counts[event] += 1
         self.write({"type": "event", "event": event, "detail": detail, "phase": phase})
+        self.sync()
 
     def summary(
         self,
@@ -181,8 +195,9 @@ class FlightLog:
         return rec
 
     def close(self) -> None:
-        """Close the file (idempotent)."""
+        """Fsync and close the file (idempotent)."""
         if self._fh is not None:
+            self.sync()
             self._fh.close()
             self._fh = None
 

@@ -111,6 +111,8 @@ class LogEvent(StrEnum):
     COMMAND = "command"
     SETPOINT_ERROR = "setpoint_error"
     DISARM = "disarm"
+    DISARM_FAILED = "disarm_failed"
+    PUBLISH_ERROR = "publish_error"
 
 
 def link_event_name(e: str) -> str:

@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from cliutil.jsonio import write_json_atomic
+
 #: Phases (names as logged) that belong to the formation part of the mission.
 FORMATION_PHASES = frozenset({"FORMATION", "HOLD"})
 LANDED_PHASE = "LANDED"
@@ -713,10 +715,9 @@ def _first_failure(
 
 
 def write_report(run_dir: Path, report: dict[str, Any]) -> Path:
-    """Write ``report.json`` (indented, NaN/inf as null) into ``run_dir``."""
-    path = Path(run_dir) / "report.json"
-    path.write_text(json.dumps(_clean(report), indent=2) + "\n", encoding="utf-8")
-    return path
+    """Write ``report.json`` into ``run_dir``: strict JSON (NaN/inf as null), atomically
+    (:func:`cliutil.jsonio.write_json_atomic`: temp file, fsync, os.replace)."""
+    return write_json_atomic(Path(run_dir) / "report.json", _clean(report))
 
 
 def _clean(obj: Any) -> Any:

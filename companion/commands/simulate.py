@@ -55,7 +55,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 from datetime import datetime
 from pathlib import Path
@@ -65,6 +64,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from cliutil.jsonio import write_json_atomic
 from companion.config import Mission, load_mission
 from companion.errors import UserError
 
@@ -327,7 +327,7 @@ def handle(args: argparse.Namespace) -> int:
         title = mission.mission.name + (" (mirror start)" if args.mirror else "")
         plots = plot_run(res.trajectory, spec, out, title=title)
         report["plots"] = [p.name for p in plots]
-    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    write_json_atomic(out / "report.json", report)  # strict JSON: non-finite -> null
     print_summary(console, report, out)
     return 0
 

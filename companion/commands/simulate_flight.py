@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import os
 import time
@@ -23,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from cliutil.jsonio import write_json_atomic
 from companion.errors import UserError
 
 #: per-run fields of FlightResult that are merged over chunks (the rest: first chunk's)
@@ -261,7 +261,7 @@ def handle_flight(args: argparse.Namespace) -> int:
         title = f"{mission.mission.name} (flight model, {response}, {autopilot})"
         plots = plot_run(traj, spec, out, title=title)
         report["plots"] = [p.name for p in plots]
-    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    write_json_atomic(out / "report.json", report)  # strict JSON: non-finite -> null
     print_flight_summary(console, report, out)
     return 0
 

@@ -410,23 +410,25 @@ class Mesh:
             health=health,
         )
 
-    def publish(self, state: AgentState) -> None:
+    def publish(self, state: AgentState) -> bool:
         """Publish this agent's state (DROP, REAL_TIME, express). Never blocks for long.
 
         Raises ValueError if ``state`` is not this agent's or not encodable (non-finite);
-        after :meth:`close` it is a no-op. A Zenoh error is counted in ``publish_errors``.
+        after :meth:`close` it is a no-op. A Zenoh error is counted in ``publish_errors``
+        and returns False; True once handed to Zenoh.
         """
         if state.agent_id != self.agent_id or self._pub is None:
             raise ValueError(f"state of agent {state.agent_id} published by agent {self.agent_id}")
         payload = encode_state(state)
         if not self._check_usable():
-            return
+            return False
         try:
             self._pub.put(payload)
         except zenoh.ZError:
             self._bump("publish_errors")
-            return
+            return False
         self._bump("published")
+        return True
 
     # ---- reading ------------------------------------------------------------------------
 
