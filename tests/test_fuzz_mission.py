@@ -12,6 +12,7 @@ import copy
 import io
 import json
 import math
+import sys
 import tempfile
 import time
 import tomllib
@@ -138,7 +139,24 @@ def run_check(path: Path) -> tuple[int, str]:
     return code, err.getvalue()
 
 
+@contextlib.contextmanager
+def cli_recursion_limit():
+    """The interpreter's default recursion limit, as the `companion` process has it
+    (hypothesis raises it to 2048 while a test runs, which would hide a RecursionError)."""
+    saved = sys.getrecursionlimit()
+    sys.setrecursionlimit(1000)
+    try:
+        yield
+    finally:
+        sys.setrecursionlimit(saved)
+
+
 def assert_user_facing(path: Path) -> None:
+    with cli_recursion_limit():
+        _assert_user_facing(path)
+
+
+def _assert_user_facing(path: Path) -> None:
     """load_mission: success or a one-line UserError; companion check: exit 0, or 2 with one
     line naming the file. Any other exception fails the test (hypothesis shows the input)."""
     t0 = time.monotonic()
