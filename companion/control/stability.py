@@ -83,15 +83,22 @@ def _jacobian(spec: FormationSpec, gains: Gains, h: float, wrt: str) -> np.ndarr
     position (``wrt = "q"``) or velocity (``"p"``) coordinate: (3N, 3N)."""
     tgt = np.asarray(spec.target_enu_m, dtype=float)
     n = spec.n
-    d = np.zeros((2 * 3 * n, n, 3))
-    for k in range(3 * n):
-        d[2 * k].flat[k] = h
-        d[2 * k + 1].flat[k] = -h
-    q = tgt[None] + d if wrt == "q" else np.broadcast_to(tgt, d.shape)
-    v = np.zeros_like(d) if wrt == "q" else d
-    rep, res = view_control_parts(spec, gains, q, q, v, v)
-    u = (rep + res).reshape(3 * n, 2, 3 * n)
-    return ((u[:, 0] - u[:, 1]) / (2.0 * h)).T
+    # coordinates per batch: the law's pair arrays stay below ~JACOBIAN_BATCH_ELEMENTS floats
+    pairs = max(1, n * (n - 1) + 4 * len(spec.volumes))
+    per = max(1, min(3 * n, JACOBIAN_BATCH_ELEMENTS // (2 * 3 * pairs)))
+    J = np.empty((3 * n, 3 * n))
+    for k0 in range(0, 3 * n, per):
+        ks = range(k0, min(3 * n, k0 + per))
+        d = np.zeros((2 * len(ks), n, 3))
+        for r, k in enumerate(ks):
+            d[2 * r].flat[k] = h
+            d[2 * r + 1].flat[k] = -h
+        q = tgt[None] + d if wrt == "q" else np.broadcast_to(tgt, d.shape)
+        v = np.zeros_like(d) if wrt == "q" else d
+        rep, res = view_control_parts(spec, gains, q, q, v, v)
+        u = (rep + res).reshape(len(ks), 2, 3 * n)
+        J[:, k0:k0 + len(ks)] = ((u[:, 0] - u[:, 1]) / (2.0 * h)).T
+    return J
 
 
 def loop_matrix(K: np.ndarray, m: LoopModel, D: np.ndarray | None = None) -> np.ndarray:
@@ -121,10 +128,94 @@ def loop_matrix(K: np.ndarray, m: LoopModel, D: np.ndarray | None = None) -> np.
     return np.block(rows)
 
 
+#: above this many position coordinates (3N) the loop's modes come from K's eigenvalues
+#: (:func:`modal_eigenvalues`): the full state matrix is 8 x 3N square (4800 at N = 200)
+MODAL_MIN_COORDS = 3 * 24
+#: eigenvalues of K below this fraction of its largest are its rigid-motion zeros (modal path)
+RIGID_SNAP = 1e-3
+#: bound on the floats of one batch of the finite-difference Jacobian (~8 MB per pair array)
+JACOBIAN_BATCH_ELEMENTS = 1_000_000
+
+
+def _mode_matrices(lam: np.ndarray, dd: np.ndarray, m: LoopModel) -> np.ndarray:
+    """(M, 8, 8) state matrices of :func:`loop_matrix` for one mode each: K -> lam (with the
+    anchor's share already in it), D -> dd, every identity block -> 1."""
+    tau_d = max(m.delay_s + 0.5 / m.rate_hz, 1e-4)
+    tau_a = max(m.lag_s, 1e-4)
+    tau_f = max(m.velocity_filter_s, 1e-4)
+    wn = m.attitude_wn
+    A = np.zeros((len(lam), 8, 8), dtype=complex)
+    A[:, 0, 1] = 1.0
+    A[:, 1, 1], A[:, 1, 3] = -m.drag_per_s, 1.0
+    A[:, 2, 2], A[:, 2, 5] = -1.0 / tau_a, 1.0 / tau_a
+    A[:, 3, 4] = 1.0
+    A[:, 4, 2], A[:, 4, 3], A[:, 4, 4] = wn * wn, -wn * wn, -2 * wn
+    A[:, 5, 0], A[:, 5, 1], A[:, 5, 5] = lam / tau_d, dd / tau_d, -1.0 / tau_d
+    A[:, 5, 6], A[:, 5, 7] = -m.k_d / tau_d, 1.0 / tau_d
+    A[:, 6, 0], A[:, 6, 1] = lam, dd + 1.0 / tau_f
+    A[:, 6, 6], A[:, 6, 7] = -m.k_d - 1.0 / tau_f, 1.0
+    A[:, 7, 0] = m.k_i * lam
+    return A
+
+
+class _Modes:
+    """K's eigen-decomposition, computed once for every kappa of :func:`schedule`."""
+
+    def __init__(self, K: np.ndarray, m: LoopModel, D: np.ndarray | None) -> None:
+        n = K.shape[0]
+        w, V = np.linalg.eig(K)
+        Vi = np.linalg.inv(V)
+        anchor = -m.k_anchor * np.kron(np.full((n // 3, n // 3), 1.0 / (n // 3)), np.eye(3))
+        # K's rigid-motion zeros are exact, but eig of the non-symmetric K returns them as
+        # ~1e-7 x its largest eigenvalue (a defective zero): snap them, or their 8 x 8 loops
+        # report spurious slow real modes
+        # a rigid formation's K has exactly 6 rigid-motion zeros: the 6 smallest |w|, when
+        # below RIGID_SNAP x the largest
+        small = np.argsort(np.abs(w))[: min(6, n)]
+        rigid = np.zeros(n, bool)
+        rigid[small] = np.abs(w[small]) < RIGID_SNAP * max(float(np.abs(w).max()), 1e-300)
+        self.lam = np.where(rigid, 0.0, w)
+        a = np.einsum("ij,jk,ki->i", Vi, anchor, V)
+        # the anchor's projection on a rotation is a rounding-size number: exactly 0 there
+        self.anchor = np.where(rigid & (np.abs(a) < 0.5 * m.k_anchor), 0.0, a)
+        self.rigid = rigid
+        self.d = np.zeros(n) if D is None else np.einsum("ij,jk,ki->i", Vi, D, V)
+
+    def eigenvalues(self, m: LoopModel, kappa: float) -> np.ndarray:
+        lam = kappa * self.lam + self.anchor
+        zero = self.rigid & (lam == 0.0)
+        A = _mode_matrices(lam, kappa * self.d, m)
+        # a mode with lam = 0 (a rigid rotation): q and the integral xi are exact zeros of its
+        # loop (column q and row xi vanish); deflate them, eig would split the defective pair
+        # into +-sqrt(eps)
+        out = [np.linalg.eigvals(A[~zero]).ravel()]
+        if zero.any():
+            out.append(np.linalg.eigvals(A[zero][:, 1:7, 1:7]).ravel())
+            out.append(np.zeros(2 * int(zero.sum())))
+        return np.concatenate(out)
+
+
+def modal_eigenvalues(K: np.ndarray, m: LoopModel, kappa: float = 1.0,
+                      D: np.ndarray | None = None) -> np.ndarray:
+    """Eigenvalues (1/s) of :func:`loop_matrix` (kappa K, m, kappa D) from the modes of K: one
+    8 x 8 loop per eigenvalue of K, with the anchor and D replaced by their diagonal in K's
+    eigenbasis. Every block of the loop is a polynomial in K when D and the anchor commute with
+    K, and then this is exact (no volume lead: D = 0; the anchor's common mode is a zero mode
+    of a translation-invariant K); otherwise the cross-coupling of modes through the volume
+    lead is left out (a first-order approximation). O((3N)^3) once, instead of O((24N)^3)."""
+    return _Modes(K, m, D).eigenvalues(m, kappa)
+
+
 def loop_stability(K: np.ndarray, m: LoopModel, kappa: float = 1.0,
-                   D: np.ndarray | None = None) -> Stability:
-    """Worst non-rigid mode of the loop with potential gains scaled by ``kappa``."""
-    e = np.linalg.eigvals(loop_matrix(kappa * K, m, None if D is None else kappa * D))
+                   D: np.ndarray | None = None, modes: _Modes | None = None) -> Stability:
+    """Worst non-rigid mode of the loop with potential gains scaled by ``kappa``; above
+    :data:`MODAL_MIN_COORDS` coordinates from K's modes (:func:`modal_eigenvalues`)."""
+    if modes is None and K.shape[0] > MODAL_MIN_COORDS:
+        modes = _Modes(K, m, D)
+    if modes is not None:
+        e = modes.eigenvalues(m, kappa)
+    else:
+        e = np.linalg.eigvals(loop_matrix(kappa * K, m, None if D is None else kappa * D))
     e = e[np.abs(e) > RIGID_TOL]
     zeta = -e.real / np.abs(e)
     i = int(np.argmin(zeta))
@@ -141,8 +232,9 @@ def schedule(K: np.ndarray, m: LoopModel, min_zeta: float = 0.3,
     """The largest kappa of :data:`KAPPAS` whose worst mode has zeta >= ``min_zeta`` (or the
     best-damped one if none does); see the module docstring."""
     best: Stability | None = None
+    modes = _Modes(K, m, D) if K.shape[0] > MODAL_MIN_COORDS else None
     for kappa in KAPPAS:
-        st = loop_stability(K, m, kappa, D)
+        st = loop_stability(K, m, kappa, D, modes)
         if st.zeta >= min_zeta:
             return st
         if best is None or st.zeta > best.zeta:

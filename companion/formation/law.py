@@ -356,9 +356,25 @@ def _batch_table(spec: FormationSpec) -> _BatchTable:
     return t
 
 
+#: one-hot scatters with more columns than this are summed with bincount (O(K) per run)
+#: instead of the dense (N, K) matmul (O(N K)): large formations only
+SCATTER_DENSE_MAX_K = 512
+
+
 def _scatter(B: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """(N, K) @ (..., K, 3) -> (..., N, 3)."""
-    return np.matmul(B, F)
+    """(N, K) @ (..., K, 3) -> (..., N, 3) for a one-hot B (column k has its 1 at row
+    idx[k]); above SCATTER_DENSE_MAX_K columns by bincount on idx, the same sums."""
+    n, k = B.shape
+    if k <= SCATTER_DENSE_MAX_K:
+        return np.matmul(B, F)
+    idx = np.argmax(B, axis=0)
+    lead = F.shape[:-2]
+    runs = int(np.prod(lead)) if lead else 1
+    Ff = np.ascontiguousarray(F).reshape(runs, k, 3)
+    flat = (np.arange(runs)[:, None] * n + idx[None, :]).ravel()
+    out = np.stack([np.bincount(flat, weights=Ff[..., c].ravel(), minlength=runs * n)
+                    for c in range(3)], axis=-1)
+    return out.reshape(*lead, n, 3)
 
 
 def all_control_parts(
