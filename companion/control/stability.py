@@ -24,7 +24,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from companion.formation.law import view_control_parts
+from companion.formation.law import pair_force_jacobians, view_control_parts
 from companion.formation.spec import FormationSpec, Gains
 
 #: the factors tried by :func:`schedule`, largest first
@@ -67,15 +67,39 @@ def stiffness_matrix(spec: FormationSpec, gains: Gains, h_m: float = 1e-6) -> np
     agent x coordinate). Raises ValueError if the spec has no target coordinates."""
     if spec.target_enu_m is None:
         raise ValueError("the formation has no target coordinates to linearise about")
-    return _jacobian(spec, gains, h_m, wrt="q")
+    if 3 * spec.n <= MODAL_MIN_COORDS:
+        return _jacobian(spec, gains, h_m, wrt="q")
+    return _pairwise_stiffness(spec, gains, h_m)
+
+
+def _pairwise_stiffness(spec: FormationSpec, gains: Gains, h_m: float) -> np.ndarray:
+    """K assembled from the pair terms' 3 x 3 Jacobians (O(pairs)) plus the volume terms
+    differenced through the law on the tuples alone: the same K as :func:`_jacobian` (to
+    finite-difference rounding), for large formations."""
+    n = spec.n
+    tgt = np.asarray(spec.target_enu_m, dtype=float)
+    K4 = np.zeros((n, n, 3, 3))
+    for a, b, J in pair_force_jacobians(spec, gains, tgt, h_m):
+        np.add.at(K4, (a, b), J)
+        np.add.at(K4, (a, a), -J)
+    K = K4.transpose(0, 2, 1, 3).reshape(3 * n, 3 * n)
+    if len(spec.volumes) and gains.k_v != 0.0:
+        vol_only = replace(spec, edges=np.zeros((0, 2), int), distances_m=np.zeros(0),
+                           repulsion_range_m=np.zeros((n, n)))
+        K = K + _jacobian(vol_only, replace(gains, k_a=0.0, k_r=0.0), h_m, wrt="q")
+    return K
 
 
 def damping_matrix(spec: FormationSpec, gains: Gains, h_mps: float = 1e-6) -> np.ndarray:
     """D (3N, 3N) = d u / d p of the law at the target and rest (the volume lead's damping,
     zero for the paper's law), 1/s."""
-    if gains.volume_lead_s <= 0.0:
+    if gains.volume_lead_s <= 0.0 or len(spec.volumes) == 0 or gains.k_v == 0.0:
         return np.zeros((3 * spec.n, 3 * spec.n))
-    return _jacobian(spec, gains, h_mps, wrt="p")
+    # only the volume terms see velocities (the lead): differentiate the law without the
+    # velocity-independent edge and repulsion terms (the same D, at a fraction of the cost)
+    vol_only = replace(spec, edges=np.zeros((0, 2), int), distances_m=np.zeros(0),
+                       repulsion_range_m=np.zeros((spec.n, spec.n)))
+    return _jacobian(vol_only, replace(gains, k_a=0.0, k_r=0.0), h_mps, wrt="p")
 
 
 def _jacobian(spec: FormationSpec, gains: Gains, h: float, wrt: str) -> np.ndarray:
@@ -176,8 +200,14 @@ class _Modes:
         rigid[small] = np.abs(w[small]) < RIGID_SNAP * max(float(np.abs(w).max()), 1e-300)
         self.lam = np.where(rigid, 0.0, w)
         a = np.einsum("ij,jk,ki->i", Vi, anchor, V)
-        # the anchor's projection on a rotation is a rounding-size number: exactly 0 there
-        self.anchor = np.where(rigid & (np.abs(a) < 0.5 * m.k_anchor), 0.0, a)
+        if rigid.any():
+            # the rigid zeros are degenerate: eig's basis of them mixes translations and
+            # rotations, in which the anchor is not diagonal. The anchor maps that subspace
+            # into itself (onto the translations) and K is zero there: its eigenvalues on the
+            # subspace (-k_anchor x 3 and 0 x 3) are the loop's exactly
+            ar = np.linalg.eigvals(Vi[rigid] @ anchor @ V[:, rigid])
+            a[rigid] = np.where(np.abs(ar) < 0.5 * m.k_anchor, 0.0, ar)
+        self.anchor = a
         self.rigid = rigid
         self.d = np.zeros(n) if D is None else np.einsum("ij,jk,ki->i", Vi, D, V)
 

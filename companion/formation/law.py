@@ -359,6 +359,7 @@ def _batch_table(spec: FormationSpec) -> _BatchTable:
 #: one-hot scatters with more columns than this are summed with bincount (O(K) per run)
 #: instead of the dense (N, K) matmul (O(N K)): large formations only
 SCATTER_DENSE_MAX_K = 512
+_SCATTER_IDX: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id(B) -> (B, row of each column)
 
 
 def _scatter(B: np.ndarray, F: np.ndarray) -> np.ndarray:
@@ -367,7 +368,13 @@ def _scatter(B: np.ndarray, F: np.ndarray) -> np.ndarray:
     n, k = B.shape
     if k <= SCATTER_DENSE_MAX_K:
         return np.matmul(B, F)
-    idx = np.argmax(B, axis=0)
+    key = id(B)
+    hit = _SCATTER_IDX.get(key)
+    if hit is None or hit[0] is not B:
+        if len(_SCATTER_IDX) > 64:
+            _SCATTER_IDX.clear()
+        hit = _SCATTER_IDX[key] = (B, np.argmax(B, axis=0))
+    idx = hit[1]
     lead = F.shape[:-2]
     runs = int(np.prod(lead)) if lead else 1
     Ff = np.ascontiguousarray(F).reshape(runs, k, 3)
@@ -581,3 +588,42 @@ def _onehot(n: int, idx: np.ndarray) -> np.ndarray:
     B = np.zeros((n, len(idx)))
     B[idx, np.arange(len(idx))] = 1.0
     return B
+
+
+def pair_force_jacobians(
+    spec: FormationSpec, gains: Gains, q: np.ndarray, h_m: float = 1e-6
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The pair terms of :func:`view_control_parts` linearised at positions ``q`` (N, 3) ENU m:
+    for the directed edges and (with k_r != 0) the directed non-neighbour pairs, ``(a, b, J)``
+    with J (P, 3, 3) = d F_ab / d x_ab, F_ab the force (m/s^2) of b on a and x_ab = q_b - q_a
+    (central differences of step ``h_m`` on x). The pair part of d u_a / d q_b is J_ab and of
+    d u_a / d q_a it is -sum_b J_ab: O(pairs) work, where differencing the whole law costs
+    O(N x pairs). The volume terms are not included."""
+    vt = _view_table(spec, None)
+    q = np.asarray(q, float)
+    eps = gains.barrier_epsilon_m
+    out = []
+    terms = [(vt.ea, vt.eb, lambda r: gains.k_a * edge_force_magnitude(r, vt.ed, vt.ec, eps),
+              vt.es)]
+    if gains.k_r != 0.0:
+        terms.append((vt.na, vt.nb,
+                      lambda r: gains.k_r * repulsion_force_magnitude(r, vt.nR, vt.nc, eps),
+                      vt.ns))
+    for a, b, magnitude, sign in terms:
+        if not len(a):
+            continue
+        x0 = q[b] - q[a]
+
+        def force(x: np.ndarray, magnitude=magnitude, sign=sign) -> np.ndarray:
+            r = np.sqrt(np.einsum("...k,...k->...", x, x))
+            F = magnitude(r)[..., None] * _units(x, r, sign)
+            return np.where(np.isfinite(F), F, 0.0)
+
+        J = np.empty((len(a), 3, 3))
+        for c in range(3):
+            xp, xm = x0.copy(), x0.copy()
+            xp[:, c] += h_m
+            xm[:, c] -= h_m
+            J[:, :, c] = (force(xp) - force(xm)) / (2.0 * h_m)
+        out.append((a, b, J))
+    return out
