@@ -182,6 +182,11 @@ def _mode_matrices(lam: np.ndarray, dd: np.ndarray, m: LoopModel) -> np.ndarray:
     return A
 
 
+def _diag_in(Vi: np.ndarray, M: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """diag(Vi @ M @ V) with one matrix product (O(n^3) in BLAS, not a 3-operand einsum)."""
+    return np.sum(Vi * (M @ V).T, axis=1)
+
+
 class _Modes:
     """K's eigen-decomposition, computed once for every kappa of :func:`schedule`."""
 
@@ -199,7 +204,7 @@ class _Modes:
         rigid = np.zeros(n, bool)
         rigid[small] = np.abs(w[small]) < RIGID_SNAP * max(float(np.abs(w).max()), 1e-300)
         self.lam = np.where(rigid, 0.0, w)
-        a = np.einsum("ij,jk,ki->i", Vi, anchor, V)
+        a = _diag_in(Vi, anchor, V).astype(complex)
         if rigid.any():
             # the rigid zeros are degenerate: eig's basis of them mixes translations and
             # rotations, in which the anchor is not diagonal. The anchor maps that subspace
@@ -209,7 +214,7 @@ class _Modes:
             a[rigid] = np.where(np.abs(ar) < 0.5 * m.k_anchor, 0.0, ar)
         self.anchor = a
         self.rigid = rigid
-        self.d = np.zeros(n) if D is None else np.einsum("ij,jk,ki->i", Vi, D, V)
+        self.d = np.zeros(n) if D is None else _diag_in(Vi, D, V)
 
     def eigenvalues(self, m: LoopModel, kappa: float) -> np.ndarray:
         lam = kappa * self.lam + self.anchor
