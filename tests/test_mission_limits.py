@@ -133,3 +133,13 @@ def test_the_modal_loop_stability_matches_the_full_state_matrix(name):
         _, z_full = worst(np.linalg.eigvals(S.loop_matrix(kappa * K, fs.loop, kappa * D)))
         _, z_mod = worst(S.modal_eigenvalues(K, fs.loop, kappa, D))
         assert z_mod == pytest.approx(z_full, abs=0.03)  # the volume lead's coupling left out
+
+
+def test_the_batch_simulator_refuses_non_finite_starts():
+    from companion.formation.batch import simulate
+
+    spec = load_mission(PAPER).formation_spec()
+    q0 = np.array(spec.target_enu_m, float)
+    q0[1, 0] = np.inf
+    with pytest.raises(ValueError, match="non-finite"):
+        simulate(spec, load_mission(PAPER).gains(), q0, duration_s=1.0)

@@ -305,6 +305,10 @@ def simulate(
     if N != spec.n:
         raise ValueError(f"q0 has {N} agents, spec has {spec.n}")
     p = np.zeros_like(q) if p0_mps is None else np.broadcast_to(p0_mps, q.shape).astype(float)
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(p))):
+        raise ValueError("q0/p0 have non-finite values: give finite ENU metres and m/s")
+    if not (np.all(np.isfinite(spec.distances_m)) and np.all(np.isfinite(spec.volumes_m3))):
+        raise ValueError("the spec has non-finite distances or volumes")
     if saturation not in ("priority", "clip", "safety"):
         raise ValueError(f"saturation {saturation!r}: use 'priority', 'clip' or 'safety'")
     if integrator not in INTEGRATORS:
