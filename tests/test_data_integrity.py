@@ -86,7 +86,9 @@ def rig(tmp_path):
     from companion.config import load_mission
     from tests.test_agent_step import PAPER, Rig
 
-    return Rig(load_mission(PAPER), tmp_path)
+    m = load_mission(PAPER)
+    m.phases = m.phases.model_copy(update={"start_settle_s": 0.0})  # READY on arrival
+    return Rig(m, tmp_path)
 
 
 def test_an_own_state_that_the_mesh_cannot_hand_on_is_counted_and_logged(rig):
