@@ -163,6 +163,28 @@ def vehicle_homes(mission: Any) -> list[tuple[float, float, float]]:
     ]
 
 
+#: the files a flight writes into its run directory (and only those are removed before the
+#: next flight into the same directory: the flight logs append, so a second flight's report
+#: would otherwise be built from the first flight's lines)
+RUN_FILE_PATTERNS = (
+    "agent_*.jsonl", "truth_*.jsonl", "companion_*.stdout", "companion_*.stderr",
+    "vehicle_*.log", "vehicles.log", "report.json", "pids.json", "pids.json.tmp",
+    "trajectories.png", "distance_errors.png", "volumes.png", "margin.png",
+)
+
+
+def clear_previous_run(out_dir: Path) -> int:
+    """Remove a previous flight's files (:data:`RUN_FILE_PATTERNS`) from ``out_dir``; any
+    other file stays. Returns how many were removed."""
+    n = 0
+    for pattern in RUN_FILE_PATTERNS:
+        for f in out_dir.glob(pattern):
+            if f.is_file():
+                f.unlink()
+                n += 1
+    return n
+
+
 def default_out_dir(mission_name: str, root: Path = Path("runs")) -> Path:
     """A fresh folder ``runs/<mission>-YYYYmmdd-HHMMSS[-k]``."""
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -573,6 +595,9 @@ def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
         opts.timeout_s = default_timeout_s(mission)
     out_dir = opts.out_dir or default_out_dir(mission.mission.name)
     out_dir.mkdir(parents=True, exist_ok=True)
+    cleared = clear_previous_run(out_dir)
+    if cleared:
+        echo(f"{out_dir}: removed {cleared} file(s) of a previous flight (logs, report, plots)")
     with contextlib.suppress(OSError, shutil.SameFileError):
         shutil.copyfile(opts.mission_path, out_dir / "mission.toml")
     launcher = Launcher(mission, opts, out_dir)

@@ -377,3 +377,22 @@ def test_report_uses_the_mission_convergence_rule(tmp_path: Path) -> None:
     assert "max(distance_tolerance_m, distance_tolerance * d)" in rep["convergence_rule"]
     plain = build_report(run, mission="m", autopilot="px4", exit_codes={1: 0, 2: 0, 3: 0, 4: 0})
     assert plain["distance_tolerance_m"] == 0.0 and plain["convergence_filter_s"] == 0.0
+
+
+def test_a_second_flight_into_the_same_directory_starts_from_clean_logs(tmp_path: Path) -> None:
+    """The flight logs append (a restarted companion keeps its earlier lines), so
+    `sim-bridge fly --out DIR` removes the previous flight's own files before it starts:
+    otherwise the second report would be built from the first flight. Other files stay."""
+    from sitl.launcher import clear_previous_run
+
+    run_files = ["agent_1.jsonl", "agent_12.jsonl", "truth_3.jsonl", "companion_2.stdout",
+                 "companion_2.stderr", "vehicle_4.log", "vehicles.log", "report.json",
+                 "pids.json", "margin.png", "trajectories.png"]
+    for name in run_files:
+        (tmp_path / name).write_text("old flight\n")
+    keep = ["mission.toml", "notes.txt", "agent_1.jsonl.bak", "my_plot.png"]
+    for name in keep:
+        (tmp_path / name).write_text("user\n")
+    assert clear_previous_run(tmp_path) == len(run_files)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(keep)
+    assert clear_previous_run(tmp_path) == 0
