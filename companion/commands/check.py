@@ -138,9 +138,9 @@ def check_estimate_clearance(console: Console, mission: Mission, spec,
     if not quiet:
         console.print(f"estimate {est.name}: relative position error ~{sigma_rel:.2f} m (1 sigma); "
                       f"smallest clearance in the target {worst:.2f} m")
-    from companion.control.setup import flight_setup
+    from companion.control.setup import safety_margin_m
 
-    kept = flight_setup(mission).safety.margin_m
+    kept = safety_margin_m(mission)
     if worst < kept:
         msg = (f"{mission.path}: formation: the target's smallest clearance r - c = {worst:.2f} m "
                f"is below the {kept:.2f} m the safety filter keeps between two {est.name} "

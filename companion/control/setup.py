@@ -63,6 +63,17 @@ def relative_position_sigma_m(mission: Any, response: str | None = None,
     return sigma_of(estimate_params(v.estimate, autopilot or v.autopilot, response or v.response))
 
 
+def safety_margin_m(mission: Any, response: str | None = None,
+                    autopilot: str | None = None) -> float:
+    """Clearance (m) the safety filter keeps beyond c_ij: above the emergency margin (the filter
+    acts first: 2 x ``collision_margin_m``, at least 0.1 m) and above
+    :data:`ESTIMATE_MARGIN_SIGMAS` x the relative error of two vehicles' estimates (the filter
+    sees estimates; the truth may be that much closer)."""
+    sigma = relative_position_sigma_m(mission, response, autopilot)
+    return max(DEFAULT_SAFETY.margin_m, 2.0 * float(mission.limits.collision_margin_m),
+               ESTIMATE_MARGIN_SIGMAS * sigma)
+
+
 def loop_model(mission: Any, response: ResponseParams, k_d: float) -> LoopModel:
     """The linearised-loop model of a mission's vehicle and command path."""
     c = mission.controller
@@ -122,14 +133,10 @@ def flight_setup(mission: Any, response: str | None = None,
         anchor=c.anchor,
         k_anchor=float(c.k_anchor),
     )
-    # safety filter: margin above the emergency margin (the filter acts first) and above
-    # ESTIMATE_MARGIN_SIGMAS x the relative error of two vehicles' estimates (the filter sees
-    # estimates; the truth may be that much closer); the reaction time of this vehicle (lag,
+    # safety filter: the clearance of safety_margin_m; the reaction time of this vehicle (lag,
     # attitude, delay and hold, jerk limit) in its braking distance
-    sigma = relative_position_sigma_m(mission, response, autopilot)
     safety = SafetyParams(
-        margin_m=max(DEFAULT_SAFETY.margin_m, 2.0 * float(mission.limits.collision_margin_m),
-                     ESTIMATE_MARGIN_SIGMAS * sigma),
+        margin_m=safety_margin_m(mission, response, autopilot),
         reaction_s=reaction_time_s(params.lag_s, lm.delay_s + 0.5 / lm.rate_hz,
                                    params.max_accel_mps2, resp.jerk_max_hor_mps3),
     )
