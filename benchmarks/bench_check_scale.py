@@ -23,28 +23,11 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
 
-
-def lattice_mission(n: int, volumes: str) -> str:
-    """The benchmark mission text with ``n`` agents and ``volumes = <volumes>``."""
-    rng = np.random.default_rng(n)
-    side = int(np.ceil(n ** (1 / 3)))
-    g = int(np.ceil(np.sqrt(n)))
-    lines = ["[mission]", f'name = "lattice{n}"', "[limits]", "geofence_radius_m = 1000.0",
-             "geofence_max_alt_m = 200.0"]
-    for i in range(n):
-        lines += ["[[agents]]", f"id = {i + 1}",
-                  f"spawn = [{2.5 * (i % g)}, {2.5 * (i // g)}, 0.0]"]
-    pts = []
-    for i in range(n):
-        p = 3.0 * np.array([i % side, (i // side) % side, i // (side * side)], float)
-        p += rng.uniform(-0.3, 0.3, 3)
-        pts.append(f'"{i + 1}" = [{p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}]')
-    lines += ["[formation]", "shape = { " + ", ".join(pts) + " }", f"volumes = {volumes}"]
-    return "\n".join(lines) + "\n"
+# the same lattice mission the test of the bound on "auto" volumes checks
+from tests.test_mission_limits import lattice_mission  # noqa: E402
 
 
 def run_check(path: Path) -> tuple[float, float, int, str]:
