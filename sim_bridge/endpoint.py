@@ -53,6 +53,7 @@ from typing import NamedTuple
 import pymap3d
 
 from sim_bridge import autopilot as ap
+from sim_bridge import signing as sg
 from sim_bridge.params import ParamTable
 
 API_BIND_BASE = 14580
@@ -62,6 +63,8 @@ GCS_TARGET_DEFAULT = 14550
 HOST = "127.0.0.1"
 MAX_PEERS = 8
 MAX_QUEUED = 4096  # frames a link keeps for its transport; beyond, new frames are dropped
+PARAM_RATE_HZ = 200.0  # PARAM_VALUE of list requests a link sends per second, all requesters
+PARAM_BURST = 16  # ... and at most this many at once (a token bucket)
 
 MAV_TYPE_QUADROTOR = 2
 # SYS_STATUS sensor bits: GYRO|ACCEL|MAG|ABS_PRESSURE|GPS|MOTOR_OUTPUTS|AHRS|PREARM_CHECK
@@ -149,21 +152,27 @@ class Link:
         self._peers_t: tuple[Peer, ...] = tuple(self.peers)
         self.outbox: list[tuple[bytes, tuple[Peer, ...]]] = []
         self.dropped = 0  # frames not queued because the outbox was full
+        self.dest: tuple[Peer, ...] | None = None  # set: the next writes go only there
         self.tx = dialect.MAVLink(self, srcSystem=sysid, srcComponent=1)
         self.rx = dialect.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self.rx.robust_parsing = True
         self.default_rates = dict(rates)
         self.interval_s: dict[int, float] = {m: 1.0 / r for m, r in rates.items() if r > 0}
         self.next_due: dict[int, float] = {}
-        self.param_queue: deque[int] = deque()
+        # parameter lists in progress: requester -> indices still to send (oldest first)
+        self.param_lists: dict[Peer | None, deque[int]] = {}
+        self.param_tokens = float(PARAM_BURST)
+        self.param_t: float | None = None
 
     def write(self, buf: bytes) -> None:
-        """File-like sink of the pymavlink encoder: queue ``buf`` for every current peer."""
-        if self._peers_t:
+        """File-like sink of the pymavlink encoder: queue ``buf`` for every current peer (or
+        only for :attr:`dest` when set)."""
+        peers = self._peers_t if self.dest is None else self.dest
+        if peers:
             if len(self.outbox) >= MAX_QUEUED:
                 self.dropped += 1
                 return
-            self.outbox.append((buf, self._peers_t))
+            self.outbox.append((buf, peers))
 
     def take_outgoing(self) -> list[tuple[bytes, tuple[Peer, ...]]]:
         """The queued ``(frame, peers)`` pairs, oldest first; the outbox is empty afterwards."""
@@ -207,9 +216,16 @@ class Endpoint:
 
     def __init__(self, instance: int, autopilot: ap.Autopilot, params: ParamTable,
                  home: tuple[float, float, float],
-                 links: Sequence[LinkSpec] | None = None) -> None:
+                 links: Sequence[LinkSpec] | None = None,
+                 signing_key: bytes | None = None, wall_at_zero_s: float = 0.0) -> None:
         """The endpoint of ``instance`` (sysid instance+1) with ``links`` (default
-        :func:`default_links`: PX4 SITL's API and GCS links). Binds nothing."""
+        :func:`default_links`: PX4 SITL's API and GCS links). Binds nothing.
+
+        ``signing_key``: 32 bytes: MAVLink 2 signing on (:mod:`sim_bridge.signing`): every frame
+        sent is signed (link id = the link's index), incoming frames that are unsigned, badly
+        signed or replayed are refused (the flavour's accept-unsigned messages excepted) and
+        counted in ``counters["signing_refused"]`` and ``signing_refused:<reason>``.
+        ``wall_at_zero_s``: the Unix time [s] at endpoint time 0, for the signing timestamp."""
         self.instance = instance
         self.sysid = instance + 1
         self.autopilot = autopilot
@@ -245,6 +261,44 @@ class Endpoint:
         self._kin_fn: Callable[[], Kinematics] | None = None
         self._geo_cache: tuple[float, tuple[float, float, float]] | None = None
         self._now = 0.0
+        self._peer: Peer | None = None  # the sender of the message being handled
+        self.wall_at_zero_s = wall_at_zero_s
+        self.signing: sg.Signing | None = None
+        if signing_key is not None:
+            self.set_signing_key(signing_key)
+
+    # ------------------------------------------------------------------ signing
+    def set_signing_key(self, key: bytes | None, timestamp: int | None = None) -> None:
+        """Turn MAVLink 2 signing on with the 32-byte ``key`` (None: off). ``timestamp``: the
+        initial signing timestamp [10 us since 2015] (SETUP_SIGNING's), else the clock's.
+        The senders' streams are kept across key changes."""
+        streams = self.signing.streams if self.signing is not None else {}
+        if key is None:
+            self.signing = None
+        else:
+            sig = sg.Signing(key, sg.ACCEPT_UNSIGNED[self.flavour], self.wall_at_zero_s)
+            sig.streams = streams
+            if timestamp is not None:
+                sig.timestamp = max(sig.timestamp, int(timestamp))
+            self.signing = sig
+        for i, lk in enumerate(self.links):
+            s = lk.tx.signing
+            s.secret_key = None if key is None else bytes(key)
+            s.link_id = i
+            s.sign_outgoing = key is not None
+            if self.signing is not None:
+                s.timestamp = max(s.timestamp, self.signing.timestamp)
+
+    def _sync_signing(self) -> None:
+        """Every link signs with a timestamp at least the vehicle's (clock and accepted)."""
+        sig = self.signing
+        if sig is None:
+            return
+        t = sig.advance(self._now)
+        for lk in self.links:
+            s = lk.tx.signing
+            if s.timestamp < t:
+                s.timestamp = t
 
     # ------------------------------------------------------------------ plumbing
     def link(self, name: str) -> Link:
@@ -288,6 +342,8 @@ class Endpoint:
             self._boot_s = now_s
         self.counters["stream_reads" if lk.stream else "datagrams"] += 1
         lk.add_peer(peer)
+        self._peer = peer
+        self._sync_signing()
         self._handle_datagram(lk, data)
 
     def _handle_datagram(self, lk: Link, data: bytes) -> None:
@@ -302,7 +358,14 @@ class Endpoint:
         if rx.buf_len() > 0 and not lk.stream:  # a datagram holds whole messages:
             self.counters["malformed"] += 1  # leftovers are garbage
             _reset_parser(rx)
+        sig = self.signing
         for msg in msgs:
+            if sig is not None and msg.get_type() != "BAD_DATA":
+                reason = sig.check(msg.get_msgbuf(), msg.get_msgId())
+                if reason is not None:
+                    self.counters["signing_refused"] += 1
+                    self.counters[f"signing_refused:{reason}"] += 1
+                    continue
             try:
                 self._handle(lk, msg)
             except Exception as exc:  # noqa: BLE001 - a bad message never stops the vehicle
@@ -443,9 +506,36 @@ class Endpoint:
         self.counters["setpoints" if res.ok else "setpoints_dropped"] += 1
 
     def _on_param_request_list(self, lk: Link, msg) -> None:
+        """Queue the whole list for the requester alone; a repeat while its list is in
+        progress changes nothing; at most MAX_PEERS requesters at once per link."""
         if not self._for_me(msg):
             return
-        lk.param_queue.extend(range(len(self.params)))
+        peer = self._peer
+        if peer in lk.param_lists:
+            self.counters["param_list_repeats"] += 1
+            return
+        if len(lk.param_lists) >= MAX_PEERS:
+            self.counters["param_list_refused"] += 1
+            return
+        lk.param_lists[peer] = deque(range(len(self.params)))
+
+    def _serve_param_lists(self, lk: Link, now_s: float) -> None:
+        """Send the queued list replies at PARAM_RATE_HZ (bursts of PARAM_BURST) per link,
+        one requester after the other (round robin), each to its requester only."""
+        if lk.param_t is not None:
+            lk.param_tokens = min(float(PARAM_BURST),
+                                  lk.param_tokens + max(0.0, now_s - lk.param_t) * PARAM_RATE_HZ)
+        lk.param_t = now_s
+        lists = lk.param_lists
+        while lists and lk.param_tokens >= 1.0:
+            peer = next(iter(lists))
+            queue = lists.pop(peer)
+            p = self.params.by_index(queue.popleft())
+            if p is not None:
+                self._send_param(lk, p.name, peer)
+                lk.param_tokens -= 1.0
+            if queue:
+                lists[peer] = queue  # to the back: the next requester goes first
 
     def _on_param_request_read(self, lk: Link, msg) -> None:
         if not self._for_me(msg):
@@ -457,7 +547,7 @@ class Endpoint:
         if p is None:
             self.counters["param_unknown"] += 1
             return
-        self._send_param(lk, p.name)
+        self._send_param(lk, p.name, self._peer)
 
     def _on_param_set(self, lk: Link, msg) -> None:
         if not self._for_me(msg):
@@ -472,12 +562,31 @@ class Endpoint:
         for link in self.links:  # PX4 broadcasts the new value
             self._send_param(link, name)
 
-    def _send_param(self, lk: Link, name: str) -> None:
+    def _send_param(self, lk: Link, name: str, peer: Peer | None = None) -> None:
+        """PARAM_VALUE of ``name`` on ``lk``: to ``peer`` only, or (None) to every peer."""
         p = self.params.param(name)
         if p is None:
             return
-        lk.tx.param_value_send(name.encode(), self.params.wire_value(p), p.ptype,
-                               len(self.params), self.params.index(name))
+        lk.dest = None if peer is None else (peer,)
+        try:
+            lk.tx.param_value_send(name.encode(), self.params.wire_value(p), p.ptype,
+                                   len(self.params), self.params.index(name))
+        finally:
+            lk.dest = None
+
+    def _on_setup_signing(self, lk: Link, msg) -> None:
+        """SETUP_SIGNING, as PX4 handles it: a key (with its initial timestamp) turns signing
+        on or replaces the key; all zeros turns it off. With signing on, only a correctly
+        signed SETUP_SIGNING gets here (it is on no accept-unsigned list). Not persisted."""
+        if not self._for_me(msg):
+            return
+        key = bytes(msg.secret_key)
+        if not any(key) and msg.initial_timestamp == 0:
+            self.set_signing_key(None)
+            self.counters["signing_disabled"] += 1
+        else:
+            self.set_signing_key(key, int(msg.initial_timestamp))
+            self.counters["signing_setup"] += 1
 
     def _on_ping(self, lk: Link, msg) -> None:
         if msg.target_system == 0 and msg.target_component == 0:
@@ -529,6 +638,7 @@ class Endpoint:
         "TIMESYNC": _on_timesync,
         "REQUEST_DATA_STREAM": _on_request_data_stream,
         "FILE_TRANSFER_PROTOCOL": _on_file_transfer_protocol,
+        "SETUP_SIGNING": _on_setup_signing,
     }
 
     # ------------------------------------------------------------------ send
@@ -560,6 +670,7 @@ class Endpoint:
             self._boot_s = now_s
         self._kin = None
         self._kin_fn = kinematics
+        self._sync_signing()
         self._flush_autopilot_events()
         if now_s >= self._next_heartbeat:
             self._next_heartbeat = now_s + 1.0
@@ -573,10 +684,8 @@ class Endpoint:
                     # keep the phase, but never fall more than one period behind
                     due[msgid] = max(t + iv, now_s)
                     self._send_message(lk, msgid)
-            for _ in range(min(len(lk.param_queue), 16)):
-                p = self.params.by_index(lk.param_queue.popleft())
-                if p is not None:
-                    self._send_param(lk, p.name)
+            if lk.param_lists:
+                self._serve_param_lists(lk, now_s)
 
     def _send_heartbeat(self, lk: Link) -> None:
         a = self.autopilot

@@ -82,6 +82,7 @@ class EmulatedVehicle:
         timing: str = "fast",
         serial: str | None = None,
         udp: bool = True,
+        signing_key: bytes | None = None,
     ) -> None:
         """Create and bind the vehicle (raises OSError when a port is taken, the serial device
         or the truth log cannot be opened, ValueError on bad arguments). ``response``: a name of
@@ -95,7 +96,9 @@ class EmulatedVehicle:
         ``timing``: "real", "fast" or "auto" (:func:`resolve_timing`). ``serial``: also serve
         MAVLink on a serial device, ``serial:///dev/ttyX:BAUD``
         (:func:`sim_bridge.transport.parse_serial_url`). ``udp``: False binds no UDP port (the
-        endpoint's UDP links then queue their frames for the caller: an in-memory vehicle)."""
+        endpoint's UDP links then queue their frames for the caller: an in-memory vehicle).
+        ``signing_key``: 32 bytes: MAVLink 2 signing on every link (:mod:`sim_bridge.signing`;
+        the signing timestamp follows the wall clock from now)."""
         if instance < 0:
             raise ValueError("instance must be >= 0")
         timing = resolve_timing(timing, response)
@@ -118,7 +121,8 @@ class EmulatedVehicle:
         serial_dev = parse_serial_url(serial) if serial is not None else None
         if serial_dev is not None:
             links.append(serial_link(serial_dev[0]))
-        self.endpoint = Endpoint(instance, self.autopilot, self.params, home, links)
+        self.endpoint = Endpoint(instance, self.autopilot, self.params, home, links,
+                                 signing_key=signing_key, wall_at_zero_s=time.time())
         self.transports: list[Transport] = []
         self.truth: TruthLog | None = None
         try:

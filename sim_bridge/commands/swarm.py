@@ -11,6 +11,7 @@ from sim_bridge.commands.vehicle import (
     check_ports,
     open_vehicles,
     run_loop,
+    signing_keys,
     truth_log_paths,
     vehicle_options,
 )
@@ -59,8 +60,9 @@ def run(args: argparse.Namespace) -> int:
     instances = list(range(base, base + n))
     check_ports(instances, opts["gcs_port"])
     truths = truth_log_paths(args.truth_log, instances)
+    opts["signing_keys"] = signing_keys(args.signing_key, instances)
     vehicles = open_vehicles(instances, opts, homes, truths)
     label = (f"swarm: {n} {opts['autopilot']} vehicles, instances {base}..{base + n - 1} "
              f"(sysid {base + 1}..{base + n}), api 127.0.0.1:{14580 + base}+k -> "
-             f"127.0.0.1:{14540 + base}+k")
+             f"127.0.0.1:{14540 + base}+k{', signed' if opts['signing_keys'] else ''}")
     return run_loop(vehicles, opts, label, f"swarm: {n} vehicles")

@@ -53,6 +53,11 @@ def add_vehicle_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", default="0", metavar="N",
                    help="seed of the estimate errors and of the response's realisation bias "
                    "(default 0; each vehicle's are derived from it and its instance)")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing on: the secret key file (32 raw bytes or 64 hex "
+                   "digits); frames sent are signed, unsigned/badly signed/replayed ones refused "
+                   "(as PX4/ArduPilot do). swarm: a path with {instance} (one key per vehicle), "
+                   "';'-separated paths, or one file for all")
 
 
 def _int(value: str | None, option: str, lo: int, hi: int, fix: str) -> int:
@@ -161,6 +166,35 @@ def truth_log_paths(value: str | None, instances: list[int]) -> list[str] | None
     return items
 
 
+def signing_keys(value: str | None, instances: list[int]) -> list[bytes] | None:
+    """``--signing-key``: the key of each vehicle (UserError naming the file and the fix):
+    one path with ``{instance}``, one path per vehicle (``;``-separated), or one for all."""
+    from sim_bridge.signing import load_key
+
+    if value is None:
+        return None
+    if "{instance}" in value:
+        paths = [value.replace("{instance}", str(i)) for i in instances]
+    else:
+        paths = [v.strip() for v in value.split(";") if v.strip()]
+        if len(paths) == 1:
+            paths = paths * len(instances)
+        elif len(paths) != len(instances):
+            raise UserError(f"--signing-key: {len(paths)} files for {len(instances)} vehicles; "
+                            "give one per vehicle (';'-separated), a path with {instance}, "
+                            "or one file for all")
+    keys = []
+    for path in paths:
+        try:
+            keys.append(load_key(path))
+        except OSError as exc:
+            raise UserError(f"--signing-key: {path}: cannot read ({exc.strerror}); give a "
+                            "readable key file") from None
+        except ValueError as exc:
+            raise UserError(f"--signing-key: {exc}") from None
+    return keys
+
+
 def open_vehicles(instances: list[int], opts: dict, homes: list | None = None,
                   truth_logs: list[str] | None = None) -> list:
     """Create the vehicles, closing those already made if one fails (UserError: exit 1 on a
@@ -169,6 +203,7 @@ def open_vehicles(instances: list[int], opts: dict, homes: list | None = None,
 
     made = []
     i = instances[0] if instances else 0
+    keys = opts.get("signing_keys")
     try:
         for k, i in enumerate(instances):
             home = homes[k] if homes else opts["home"]
@@ -180,7 +215,8 @@ def open_vehicles(instances: list[int], opts: dict, homes: list | None = None,
                                             response_bias_enu=opts.get("response_bias"),
                                             estimate=opts["estimate"],
                                             seed=opts["seed"], truth_log=truth,
-                                            timing=opts.get("timing", "fast"), serial=serial))
+                                            timing=opts.get("timing", "fast"), serial=serial,
+                                            signing_key=keys[k] if keys else None))
             except OSError as exc:
                 if serial is not None and exc.filename == opts["serial_path"]:
                     raise UserError(f"--serial: {exc.filename}: cannot open ({exc.strerror}); "
@@ -214,9 +250,14 @@ def run_loop(vehicles: list, opts: dict, label: str, short: str) -> int:
         loop.close()
     bad = sum(v.endpoint.counters["malformed"] + v.endpoint.counters["unknown"]
               for v in vehicles)
+    refused = ""
+    if opts.get("signing_keys"):
+        n = sum(v.endpoint.counters["signing_refused"] for v in vehicles)
+        refused = f", signing refused {n}"
     print(f"sim-bridge {short} stopped: {stats.ticks} ticks in {stats.wall_s:.1f} s, "
           f"overruns {stats.overruns} ({stats.skipped_s:.2f} s skipped), max lag "
-          f"{stats.max_lag_s * 1000:.1f} ms, malformed/unknown messages {bad}", flush=True)
+          f"{stats.max_lag_s * 1000:.1f} ms, malformed/unknown messages {bad}{refused}",
+          flush=True)
     return 0
 
 
@@ -238,6 +279,7 @@ def run(args: argparse.Namespace) -> int:
         opts["serial"], opts["serial_path"] = args.serial, path
         serial = f", serial {path} {baud} baud"
     check_ports([inst], opts["gcs_port"])
+    opts["signing_keys"] = signing_keys(args.signing_key, [inst])
     vehicles = open_vehicles([inst], opts, truth_logs=truth_log_paths(args.truth_log, [inst]))
     gcs = (f"gcs 127.0.0.1:{18570 + inst} -> 127.0.0.1:{opts['gcs_port']}"
            if opts["gcs_port"] else "gcs off")
@@ -247,6 +289,6 @@ def run(args: argparse.Namespace) -> int:
              f"{opts['response']}{bias} estimate {opts['estimate']} timing {vehicles[0].timing}: "
              f"api 127.0.0.1:{14580 + inst} -> 127.0.0.1:{14540 + inst}, "
              f"{gcs}{serial}, home {opts['home'][0]:.7f},{opts['home'][1]:.7f},"
-             f"{opts['home'][2]:.1f}")
+             f"{opts['home'][2]:.1f}{', signed' if opts['signing_keys'] else ''}")
     sys.stdout.flush()
     return run_loop(vehicles, opts, label, f"vehicle: instance {inst}")
