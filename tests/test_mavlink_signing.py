@@ -428,3 +428,89 @@ def test_random_key_file_roundtrip(tmp_path) -> None:
     path = tmp_path / "k"
     path.write_text(secrets.token_hex(32) + "\n")
     assert len(sg.load_key(path)) == 32
+
+
+# ------------------------------------------------------------------ the companion's link (MAVSDK)
+
+ORIGIN = (47.397742, 8.545594, 488.0)
+RELAY_PORT = 18599  # instance 29's GCS port (its GCS link is off here): MAVSDK's private port
+
+
+async def _fly(url: str) -> list[str]:
+    """The companion's MAVSDK link: connect, arm, take off, land; the steps reached."""
+    from companion.vehicle.mavsdk_link import MavsdkLink
+
+    done: list[str] = []
+    link = MavsdkLink(url, ORIGIN)
+    try:
+        await link.connect(10.0)
+        done.append("connected")
+        await link.wait_healthy(10.0)
+        done.append("healthy")
+        await link.arm()
+        done.append("armed")
+        await link.takeoff(2.5)
+        done.append("took off")
+        await link.land()
+        await link.wait_landed_disarmed(30.0)
+        done.append("landed")
+    except Exception as exc:  # noqa: BLE001 - the step reached is the result
+        done.append(f"failed: {exc}")
+    finally:
+        await link.close()
+    return done
+
+
+@pytest.mark.slow
+def test_mavsdk_cannot_sign_its_commands_are_refused(spawn, tmp_path) -> None:
+    """MAVSDK (4.x, libcmavsdk) has no signing: it reads the signed telemetry (it ignores
+    signatures) but its unsigned arm is refused by a signing vehicle."""
+    import asyncio
+
+    keyfile = tmp_path / "vehicle.key"
+    keyfile.write_text(KEY.hex())
+    proc = spawn("sim-bridge", "vehicle", "--instance", str(INSTANCE), "--gcs-port", "0",
+                 "--signing-key", str(keyfile))
+    _wait_ready(proc)
+    done = asyncio.run(_fly(f"udpin://127.0.0.1:{14540 + INSTANCE}"))
+    assert done[:2] == ["connected", "healthy"] and done[2].startswith("failed: arm"), done
+    proc.terminate()
+    out, _ = proc.communicate(timeout=10)
+    assert int(out.rsplit("signing refused ", 1)[1].split()[0]) > 0
+
+
+@pytest.mark.slow
+def test_companion_flies_through_a_mavproxy_signing_relay(spawn, tmp_path) -> None:
+    """The documented alternative: MAVProxy on the companion computer signs what MAVSDK sends
+    (re-packed as MAVSDK's own system/component, 1/195) and refuses unsigned frames from the
+    vehicle; MAVSDK talks to it on a private loopback port. Key = SHA-256(passphrase)."""
+    import asyncio
+    import hashlib
+    import subprocess
+    import sys
+
+    from tests.conftest import cli_env, stop_process
+
+    passphrase = "formation-" + secrets.token_hex(4)
+    keyfile = tmp_path / "vehicle.key"
+    keyfile.write_text(hashlib.sha256(passphrase.encode()).hexdigest())
+    proc = spawn("sim-bridge", "vehicle", "--instance", str(INSTANCE), "--gcs-port", "0",
+                 "--signing-key", str(keyfile))
+    _wait_ready(proc)
+    relay = subprocess.Popen(
+        [sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpin:127.0.0.1:{14540 + INSTANCE}",
+         f"--out=udp:127.0.0.1:{RELAY_PORT}", "--mav20", "--source-system=1",
+         "--source-component=195", "--daemon", "--non-interactive",
+         f"--state-basedir={tmp_path}",
+         f"--cmd=signing key {passphrase}; set allow_unsigned 0; set heartbeat 0"],
+        cwd=tmp_path, env=cli_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        stdin=subprocess.DEVNULL)
+    try:
+        time.sleep(3.0)
+        done = asyncio.run(_fly(f"udpin://127.0.0.1:{RELAY_PORT}"))
+    finally:
+        stop_process(relay)
+    assert done == ["connected", "healthy", "armed", "took off", "landed"], done
+    proc.terminate()
+    out, _ = proc.communicate(timeout=10)
+    assert int(out.rsplit("signing refused ", 1)[1].split()[0]) == 0
