@@ -37,6 +37,12 @@ SYS_STATUS (GPS present and healthy) or, once an EKF_STATUS_REPORT arrived (Ardu
 PREARM_CHECK health bit; GPS_RAW_INT only feeds ``gps_info``. So with real timing no position,
 global position or home is sent before the estimator has one.
 
+Signing (``signing_key``, :mod:`sim_bridge.signing`): every frame sent is signed; each incoming
+frame is checked before it is handled (unsigned, badly signed, replayed: refused and counted,
+the flavour's accept-unsigned messages excepted); SETUP_SIGNING sets or clears the key.
+Parameters: PARAM_VALUE replies go to the peer that asked only; a list in progress is not
+restarted by repeats; list replies leave each link at PARAM_RATE_HZ at most.
+
 Frames: LOCAL_POSITION_NED is NED metres from the vehicle's home; GLOBAL_POSITION_INT is the
 home's geodetic position plus that offset (pymap3d), ``relative_alt`` above home.
 """
@@ -361,7 +367,10 @@ class Endpoint:
         sig = self.signing
         for msg in msgs:
             if sig is not None and msg.get_type() != "BAD_DATA":
-                reason = sig.check(msg.get_msgbuf(), msg.get_msgId())
+                try:
+                    reason = sig.check(msg.get_msgbuf(), msg.get_msgId())
+                except Exception:  # noqa: BLE001 - a frame the check cannot read is refused
+                    reason = "unsigned"
                 if reason is not None:
                     self.counters["signing_refused"] += 1
                     self.counters[f"signing_refused:{reason}"] += 1
