@@ -186,6 +186,29 @@ class TransportSection(_Section):
     lease_ms: int = Field(1000, ge=100, le=60000)
     stale_after_ms: int = Field(250, ge=10, le=60000)
     lost_after_ms: int = Field(1000, ge=10, le=600000)
+    # authenticated mesh (docs/missions.md): "tls" = Zenoh over mutual TLS with the fleet's
+    # certificates in keys_dir (relative to the mission file) + access control by identity
+    security: Literal["none", "tls"] = "none"
+    keys_dir: str = Field("keys", min_length=1)
+    operators: list[str] = Field(default_factory=lambda: ["operator"], min_length=1)
+
+    @field_validator("operators")
+    @classmethod
+    def _operator_names(cls, v: list[str]) -> list[str]:
+        # the certificate common name and file stem of an operator (companion.mesh.security)
+        for i, name in enumerate(v):
+            if (not re.match(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$", name)
+                    or name.startswith("agent-") or name == "ca"):
+                raise MissionFieldError(
+                    f"transport.operators[{i}]",
+                    f"{name!r} is not an operator identity name",
+                    "use 1-64 letters, digits, '_', '.', '-' (not 'ca', not 'agent-*')",
+                )
+        if len(set(v)) != len(v):
+            raise MissionFieldError(
+                "transport.operators", f"{v} repeats a name", "list every operator once"
+            )
+        return v
 
     @field_validator("endpoints")
     @classmethod
@@ -213,6 +236,14 @@ class TransportSection(_Section):
                 "client mode needs at least one router endpoint",
                 'add endpoints = ["tcp/ROUTER:7447"] or use mode = "peer"',
             )
+        if self.security == "tls":
+            for i, ep in enumerate(self.endpoints):
+                if not ep.startswith("tls/"):
+                    raise MissionFieldError(
+                        f"transport.endpoints[{i}]",
+                        f"{ep!r} is not a TLS locator but security is \"tls\"",
+                        'write it as "tls/HOST:PORT" or set security = "none"',
+                    )
         return self
 
 

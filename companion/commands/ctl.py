@@ -24,15 +24,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--zenoh-base-port", type=int, default=None, help="override base_port")
     p.add_argument("--agent", type=int, default=0, help="only this agent (default: all)")
     p.add_argument("--timeout", type=float, default=3.0, help="wait for the agents (s)")
+    p.add_argument(
+        "--keys", default=None, metavar="DIR",
+        help="secure mesh with the fleet keys in DIR (overrides [transport] keys_dir)",
+    )  # fmt: skip
+    p.add_argument(
+        "--identity", default="", metavar="NAME",
+        help="operator identity on a secure mesh (default: the first [transport] operators)",
+    )  # fmt: skip
     p.set_defaults(func=handle)
 
 
 def handle(args: argparse.Namespace) -> int:
     """Send the command; print which agents were reached."""
+    from companion.commands.keys import use_keys_dir
     from companion.config import load_mission
     from companion.mesh.mesh import send_operator_command
 
     mission = load_mission(args.mission)
+    use_keys_dir(mission, args.keys)
     ids = [int(a.id) for a in mission.agents]
     if args.agent and args.agent not in ids:
         raise UserError(f"--agent: no agent {args.agent} in {args.mission}; use one of {ids}")
@@ -42,6 +52,7 @@ def handle(args: argparse.Namespace) -> int:
         target=args.agent,
         base_port_override=args.zenoh_base_port,
         timeout_s=args.timeout,
+        operator=args.identity,
     )
     if not reached:
         print(f"companion ctl: no agent of {mission.mission.name} reachable; nothing sent")

@@ -52,6 +52,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="autopilot flavour that 'realistic' stands for in the schedule (default: the "
         "mission's [vehicle] autopilot; the link itself detects the flavour)",
     )
+    p.add_argument(
+        "--keys",
+        default=None,
+        metavar="DIR",
+        help="secure mesh with the fleet keys in DIR (CA + agent-<id>.pem/.key; overrides "
+        "[transport] security and keys_dir)",
+    )
     p.set_defaults(func=handle)
 
 
@@ -78,6 +85,11 @@ def handle(args: argparse.Namespace) -> int:
     port = args.zenoh_base_port
     if port is not None and not 1024 <= port <= 65535 - len(mission.agents):
         raise UserError(f"--zenoh-base-port: {port} out of range; use 1024..{65535 - 100}")
+    from companion.commands.keys import use_keys_dir
+    from companion.mesh.mesh import mesh_identity
+
+    use_keys_dir(mission, args.keys)
+    mesh_identity(mission, args.agent)  # UserError for a missing or unreadable key file
     try:
         from companion.agent import run_agent
 

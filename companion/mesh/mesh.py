@@ -36,6 +36,7 @@ import time
 import weakref
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -50,6 +51,14 @@ from companion.mesh.messages import (
     encode_command,
     encode_state,
     parse_command_name,
+)
+from companion.mesh.security import (
+    DEFAULT_OPERATOR,
+    TlsIdentity,
+    access_control_config,
+    agent_name,
+    identity_in,
+    tls_link_config,
 )
 from companion.mesh.table import NeighbourTable, PeerView
 from companion.status import Health, Phase
@@ -81,6 +90,10 @@ class MeshConfig:
     ``stale_after_ms`` / ``lost_after_ms``: neighbour table classification thresholds.
     ``max_future_ms``: a state whose sender time is further ahead of this host's wall clock is
     dropped (the agents' clocks must agree within it: NTP or GNSS time).
+    ``tls``: this node's identity (fleet CA, certificate, key): every link is mutual TLS (only
+    ``tls/`` locators are accepted) and the session enforces the fleet's access control on what
+    it receives (:func:`companion.mesh.security.access_control_config` over ``acl_ids`` and
+    ``operators``). None = plain TCP, no access control.
     """
 
     prefix: str
@@ -96,6 +109,9 @@ class MeshConfig:
     scouting_delay_ms: int = 50
     timestamping: bool = False
     max_future_ms: int = 2000
+    tls: TlsIdentity | None = None
+    acl_ids: tuple[int, ...] = ()
+    operators: tuple[str, ...] = (DEFAULT_OPERATOR,)
 
     def __post_init__(self) -> None:
         for chunk in self.prefix.split("/"):
@@ -159,11 +175,51 @@ class MeshConfig:
         }
         if self.agent_id:
             conf["metadata"] = {"name": f"{self.base_key}/{self.agent_id}"}
+        if self.tls is not None:
+            conf["transport"]["link"]["tls"] = tls_link_config(self.tls)
+            conf["transport"]["link"]["protocols"] = ["tls"]
+            conf["access_control"] = access_control_config(
+                self.base_key, self.acl_ids, self.operators
+            )
         return zenoh.Config.from_json5(json.dumps(conf))
 
 
-def _peer_endpoint(base_port: int, index: int) -> str:
-    return f"tcp/127.0.0.1:{base_port + index}"
+def _peer_endpoint(base_port: int, index: int, scheme: str = "tcp") -> str:
+    return f"{scheme}/127.0.0.1:{base_port + index}"
+
+
+def mesh_identity(
+    mission: Any, agent_id: int | None, keys_dir: str | Path | None = None, operator: str = ""
+) -> TlsIdentity | None:
+    """The TLS identity of agent ``agent_id`` (None/0 = the operator ``operator``) for
+    ``mission``, or None when the mesh is plain (``[transport] security = "none"`` and no
+    ``keys_dir`` override). ``keys_dir`` (e.g. ``companion run --keys``) overrides the mission's
+    ``transport.keys_dir`` and turns TLS on; a relative mission ``keys_dir`` is taken from the
+    mission file's folder. Raises UserError (one line naming the field and file) when a file is
+    missing or unreadable."""
+    t = mission.transport
+    src = str(getattr(mission, "path", "mission"))
+    if keys_dir is None and t.security != "tls":
+        return None
+    if keys_dir is not None:
+        where, folder = "--keys", Path(keys_dir)
+    else:
+        where = "transport.keys_dir"
+        folder = Path(t.keys_dir)
+        if not folder.is_absolute():
+            folder = Path(src).parent / folder
+    name = agent_name(agent_id) if agent_id else (operator or t.operators[0])
+    if not agent_id and name not in t.operators:
+        raise UserError(
+            f"{src}: transport.operators: {name!r} is not an operator of the mission; "
+            f"use one of {list(t.operators)} or add it"
+        )
+    ident = identity_in(folder, name)
+    try:
+        ident.check(f"{src}: {where}")
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    return ident
 
 
 def mesh_config_for(
@@ -171,6 +227,8 @@ def mesh_config_for(
     agent_id: int | None,
     base_port_override: int | None = None,
     watch_ids: Iterable[int] | None = None,
+    keys_dir: str | Path | None = None,
+    operator: str = "",
 ) -> MeshConfig:
     """Build the :class:`MeshConfig` of agent ``agent_id`` (None/0 = operator) from a Mission.
 
@@ -183,6 +241,9 @@ def mesh_config_for(
     ``tcp/0.0.0.0:(base_port + i)`` and discover peers by multicast scouting on that interface.
     Client mode: connect to the router ``endpoints``, listen on nothing.
     Lease and stale/lost thresholds come from ``[transport]``.
+    Secure (``[transport] security = "tls"`` or a ``keys_dir`` override, see
+    :func:`mesh_identity`): the same topology on ``tls/`` locators, with the agent's (or the
+    operator's) certificate and the fleet's access control.
     """
     t = mission.transport
     name = mission.mission.name
@@ -193,15 +254,26 @@ def mesh_config_for(
     if own and own not in ids:
         raise UserError(f"{src}: agents: no agent with id {own}; use one of {ids}")
     watch = [i for i in (ids if watch_ids is None else watch_ids) if i != own]
+    tls = mesh_identity(mission, own, keys_dir, operator)
+    scheme = "tcp" if tls is None else "tls"
+    if tls is not None:
+        bad = [e for e in t.endpoints if not e.startswith("tls/")]
+        if bad:
+            raise UserError(
+                f"{src}: transport.endpoints: {bad[0]!r} is not a TLS locator on a secure mesh; "
+                'write it as "tls/HOST:PORT"'
+            )
     listen: list[str] = []
     connect: list[str] = []
     if t.mode == "peer":
         if own:
             idx = ids.index(own)
             host = "0.0.0.0" if t.multicast_interface else "127.0.0.1"
-            listen.append(f"tcp/{host}:{base_port + idx}")
+            listen.append(f"{scheme}/{host}:{base_port + idx}")
         if not t.multicast_interface:
-            connect.extend(_peer_endpoint(base_port, ids.index(j)) for j in watch if j in ids)
+            connect.extend(
+                _peer_endpoint(base_port, ids.index(j), scheme) for j in watch if j in ids
+            )
         connect.extend(e for e in t.endpoints if e not in connect)
     else:
         if not t.endpoints:
@@ -222,6 +294,9 @@ def mesh_config_for(
             lease_ms=int(t.lease_ms),
             stale_after_ms=int(t.stale_after_ms),
             lost_after_ms=int(t.lost_after_ms),
+            tls=tls,
+            acl_ids=tuple(ids),
+            operators=tuple(t.operators),
         )
     except ValueError as exc:
         raise UserError(f"{src}: transport: {exc}; fix the mission name or [transport]") from None
@@ -624,14 +699,18 @@ def send_operator_command(
     base_port_override: int | None = None,
     timeout_s: float = 3.0,
     repeats: int = 3,
+    keys_dir: str | Path | None = None,
+    operator: str = "",
 ) -> set[int]:
     """Send ``cmd`` to the agents of ``mission`` from a short-lived operator session.
 
     Waits up to ``timeout_s`` for the agents' liveliness tokens (so the links are up), sends
-    the command ``repeats`` times, and returns the ids that were present (reached).
+    the command ``repeats`` times, and returns the ids that were present (reached). On a secure
+    mesh the session uses the operator identity ``operator`` (default: the mission's first
+    ``[transport] operators``) from the keys directory (``keys_dir`` overrides the mission's).
     """
     parse_command_name(cmd)  # ValueError before opening anything
-    cfg = mesh_config_for(mission, None, base_port_override)
+    cfg = mesh_config_for(mission, None, base_port_override, keys_dir=keys_dir, operator=operator)
     ids = [int(a.id) for a in mission.agents]
     with Mesh(cfg, watch_ids=(), known_ids=ids) as mesh:
         present = mesh.wait_for_peers(ids if target == 0 else [target], timeout_s)
