@@ -39,9 +39,10 @@ def handle(args: argparse.Namespace) -> int:
     """Send the command; print which agents were reached."""
     from companion.commands.keys import use_keys_dir
     from companion.config import load_mission
-    from companion.mesh.mesh import send_operator_command
+    from companion.mesh.mesh import mesh_identity, send_operator_command
 
     mission = load_mission(args.mission)
+    mesh_identity(mission, None, args.keys, args.identity)  # UserError: a bad key file
     use_keys_dir(mission, args.keys)
     ids = [int(a.id) for a in mission.agents]
     if args.agent and args.agent not in ids:

@@ -88,8 +88,8 @@ def handle(args: argparse.Namespace) -> int:
     from companion.commands.keys import use_keys_dir
     from companion.mesh.mesh import mesh_identity
 
+    mesh_identity(mission, args.agent, args.keys)  # UserError: missing or unreadable key file
     use_keys_dir(mission, args.keys)
-    mesh_identity(mission, args.agent)  # UserError for a missing or unreadable key file
     try:
         from companion.agent import run_agent
 

@@ -59,7 +59,12 @@ class TlsIdentity:
     private_key: Path
 
     def check(self, where: str) -> None:
-        """Raise ValueError (one line naming ``where`` and the file) if a file is unusable."""
+        """Raise ValueError (one line naming ``where`` and the file) if a file is missing,
+        unreadable, not PEM, or the key does not belong to the certificate."""
+        from cryptography import x509
+        from cryptography.hazmat.primitives import serialization
+
+        loaded: dict[str, Any] = {}
         for label, path in (
             ("CA certificate", self.ca),
             ("certificate", self.certificate),
@@ -73,10 +78,28 @@ class TlsIdentity:
             try:
                 data = path.read_bytes()
             except OSError as exc:
-                raise ValueError(f"{where}: {label} {path} unreadable ({exc.strerror})") from None
-            marker = b"PRIVATE KEY-----" if label == "private key" else b"BEGIN CERTIFICATE-----"
-            if marker not in data:
-                raise ValueError(f"{where}: {label} {path} is not a PEM {label}")
+                raise ValueError(
+                    f"{where}: {label} {path} unreadable ({exc.strerror}); fix its permissions"
+                ) from None
+            try:
+                if label == "private key":
+                    loaded[label] = serialization.load_pem_private_key(data, password=None)
+                else:
+                    loaded[label] = x509.load_pem_x509_certificate(data)
+            except (ValueError, TypeError):
+                raise ValueError(
+                    f"{where}: {label} {path} is not an unencrypted PEM {label}; recreate it "
+                    "with `companion keys MISSION --out DIR --force`"
+                ) from None
+        pub = serialization.PublicFormat.SubjectPublicKeyInfo
+        enc = serialization.Encoding.DER
+        if loaded["certificate"].public_key().public_bytes(enc, pub) != loaded[
+            "private key"
+        ].public_key().public_bytes(enc, pub):
+            raise ValueError(
+                f"{where}: private key {self.private_key} does not belong to certificate "
+                f"{self.certificate}; use the pair written together by `companion keys`"
+            )
 
 
 def identity_in(keys_dir: Path, name: str) -> TlsIdentity:
