@@ -10,7 +10,12 @@ watching every other agent. Measured in each agent over ``--duration`` s after a
   oldest neighbour sample in the table (what the law would use);
 - CPU: process time / wall time over the window (% of one core), the ``publish()`` call time.
 
-Usage: ``python benchmarks/bench_mesh.py [--agents 4] [--rate 50] [--duration 20]``
+Usage: ``python benchmarks/bench_mesh.py [--agents 4] [--rate 50] [--duration 20] [--secure]``
+
+``--secure``: the same over the authenticated mesh (``[transport] security = "tls"``): mutual
+TLS on ``tls/127.0.0.1`` with per-agent certificates of one fleet CA (made in a temporary
+folder by :func:`companion.mesh.security.generate_fleet_keys`) and the fleet's access control
+checked by every receiving session.
 
 ``--flood K`` instead measures the table lookup a control step makes (``Mesh.table()`` plus
 ``relative_positions``) in one process: agent 1 and agent 2 on real Zenoh sessions (loopback,
@@ -51,12 +56,20 @@ def worker(args: argparse.Namespace) -> None:
     n, i = args.agents, args.index
     ids = list(range(1, n + 1))
     me = ids[i]
+    scheme = "tls" if args.keys else "tcp"
+    tls = None
+    if args.keys:
+        from companion.mesh.security import agent_name, identity_in
+
+        tls = identity_in(Path(args.keys), agent_name(me))
     cfg = MeshConfig(
         prefix="bench",
         mission="mesh",
         agent_id=me,
-        listen=[f"tcp/127.0.0.1:{args.base_port + i}"],
-        connect=[f"tcp/127.0.0.1:{args.base_port + j}" for j in range(n) if j != i],
+        listen=[f"{scheme}/127.0.0.1:{args.base_port + i}"],
+        connect=[f"{scheme}/127.0.0.1:{args.base_port + j}" for j in range(n) if j != i],
+        tls=tls,
+        acl_ids=tuple(ids),
     )
     latencies_us: list[float] = []
     recording = [False]
@@ -236,6 +249,9 @@ def main() -> int:
                     help="sys.setswitchinterval in the agents (0 = Python default 5 ms)")
     ap.add_argument("--flood", type=int, default=0, metavar="K",
                     help="measure the table lookup with K foreign liveliness tokens instead")
+    ap.add_argument("--secure", action="store_true",
+                    help="mutual TLS with per-agent certificates + access control")
+    ap.add_argument("--keys", default="", help=argparse.SUPPRESS)
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--index", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--start-at", type=float, default=0.0, help=argparse.SUPPRESS)
@@ -246,14 +262,25 @@ def main() -> int:
     if args.flood:
         return flood(args)
 
-    start_at = time.time() + 3.0
+    keys: list[str] = []
+    tmp = None
+    if args.secure:
+        import tempfile
+
+        from companion.mesh.security import generate_fleet_keys
+
+        tmp = tempfile.TemporaryDirectory(prefix="bench_mesh_keys_")
+        generate_fleet_keys(Path(tmp.name), list(range(1, args.agents + 1)))
+        keys = ["--keys", tmp.name]
+    start_at = time.time() + 3.0 + (2.0 if args.secure else 0.0)
     env = dict(os.environ, PYTHONPATH=str(REPO))
     procs = [
         subprocess.Popen(
             [sys.executable, __file__, "--worker", "--index", str(i), "--agents", str(args.agents),
              "--rate", str(args.rate), "--duration", str(args.duration), "--warmup",
              str(args.warmup), "--base-port", str(args.base_port), "--start-at", str(start_at),
-             "--busy-ms", str(args.busy_ms), "--switch-interval-ms", str(args.switch_interval_ms)],
+             "--busy-ms", str(args.busy_ms), "--switch-interval-ms", str(args.switch_interval_ms),
+             *keys],
             stdout=subprocess.PIPE, text=True, env=env,
         )
         for i in range(args.agents)
@@ -268,6 +295,8 @@ def main() -> int:
             if p.poll() is None:
                 p.kill()
                 p.wait()
+        if tmp is not None:
+            tmp.cleanup()
     errors = [r for r in results if "error" in r]
     if errors:
         print(errors)
@@ -276,7 +305,8 @@ def main() -> int:
     ages = [x for r in results for x in r["ages_ms"]]
     expected = args.agents * (args.agents - 1) * args.rate * args.duration
     print(f"bench_mesh: {args.agents} agents (processes), {args.rate:g} Hz, {args.duration:g} s, "
-          f"peer full mesh on loopback, callback -> locked table, busy {args.busy_ms:g} ms/tick, "
+          f"peer full mesh on loopback ({'mTLS + access control' if args.secure else 'plain tcp'}),"
+          f" callback -> locked table, busy {args.busy_ms:g} ms/tick, "
           f"switch interval {args.switch_interval_ms or 5:g} ms")
     print(f"  deliveries recorded {len(lat)} (expected ~{expected:.0f})")
     print(f"  publish-to-table latency us: p50 {_pct(lat, 50):.0f}  p90 {_pct(lat, 90):.0f}  "

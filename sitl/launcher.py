@@ -84,6 +84,8 @@ class FlyOptions:
     vehicle_tick_hz: float | None = None  # None: emulator default (250), 100 in auto swarm mode
     plots: bool = True
     python: str = sys.executable
+    secure: bool = False  # --secure: mTLS + access control (keys made in DIR/keys if needed)
+    keys_dir: Path | None = None  # the keys the companions get with --keys (set by fly)
 
 
 @dataclass
@@ -344,6 +346,8 @@ class Launcher:
             ]  # fmt: skip
             if self.opts.zenoh_base_port is not None:
                 cmd += ["--zenoh-base-port", str(self.opts.zenoh_base_port)]
+            if self.opts.keys_dir is not None:
+                cmd += ["--keys", str(self.opts.keys_dir)]
             self._start(
                 "companion", agent, cmd, f"companion_{agent}.stdout", f"companion_{agent}.stderr"
             )
@@ -539,6 +543,27 @@ def check_options(mission: Any, opts: FlyOptions) -> None:
         )
 
 
+def prepare_keys(mission: Any, opts: FlyOptions, out_dir: Path) -> str:
+    """The mesh security of the flight ("none" or "tls"). With ``--secure`` on a plain mission,
+    creates the fleet keys in ``out_dir/keys`` and sets ``opts.keys_dir``; a mission with
+    ``security = "tls"`` keeps its own keys, checked here (UserError before anything starts)."""
+    from companion.mesh.mesh import mesh_identity
+    from companion.mesh.security import generate_fleet_keys
+
+    if mission.transport.security == "tls":
+        for a in mission.agents:
+            mesh_identity(mission, int(a.id))
+        return "tls"
+    if not opts.secure:
+        return "none"
+    keys = out_dir / "keys"
+    ids = [int(a.id) for a in mission.agents]
+    generate_fleet_keys(keys, ids, list(mission.transport.operators),
+                        fleet=mission.mission.name, days=2, force=True)  # fmt: skip
+    opts.keys_dir = keys.resolve()
+    return "tls"
+
+
 def make_report(
     out_dir: Path,
     mission: Any,
@@ -600,10 +625,12 @@ def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
         echo(f"{out_dir}: removed {cleared} file(s) of a previous flight (logs, report, plots)")
     with contextlib.suppress(OSError, shutil.SameFileError):
         shutil.copyfile(opts.mission_path, out_dir / "mission.toml")
+    security = prepare_keys(mission, opts, out_dir)
     launcher = Launcher(mission, opts, out_dir)
     title = (
         f"{mission.mission.name}: {len(mission.agents)} agents, {launcher.autopilot} "
         f"({launcher.response}, estimate {launcher.estimate}) -> {out_dir}"
+        + (", mesh mTLS + access control" if security == "tls" else "")
     )
     echo(title)
 
@@ -676,6 +703,7 @@ def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
             "vehicles_in_one_process": opts.vehicles_in_one_process,
             "vehicle_tick_hz": opts.vehicle_tick_hz,
             "launcher_reason": reason,
+            "mesh_security": security,
         },
     )
     ok = bool(report["success"])

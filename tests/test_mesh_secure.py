@@ -261,3 +261,33 @@ def test_tls_mission_with_a_tcp_endpoint_is_refused(tmp_path: Path) -> None:
     r = run_cli("companion", "check", str(mission))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     assert "transport.endpoints[0]" in r.stderr and "tls/" in r.stderr
+
+
+@pytest.mark.slow
+def test_paper_mission_flies_secure_to_success(tmp_path: Path) -> None:
+    """`sim-bridge fly --secure` (emulator instances 8-11, Zenoh 19020-19023): the run's fleet
+    keys are made in the run directory and every companion flies on them."""
+    out = tmp_path / "run"
+    res = run_cli("sim-bridge", "fly", "configs/paper_tetrahedron.toml", "--secure",
+                  "--out", str(out), "--instance-base", "8", "--zenoh-base-port", "19020",
+                  "--no-progress", "--no-plots", timeout=400)  # fmt: skip
+    assert res.returncode == 0, res.stdout + res.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["success"] and report["converged"] and report["mesh_security"] == "tls"
+    keys = out / "keys"
+    for i in (1, 2, 3, 4):
+        assert stat.S_IMODE(os.stat(keys / f"agent-{i}.key").st_mode) == 0o600
+    comps = [p for p in json.loads((out / "pids.json").read_text())["processes"]
+             if p["role"] == "companion"]  # fmt: skip
+    assert len(comps) == 4
+    for p in comps:
+        assert p["cmd"][p["cmd"].index("--keys") + 1] == str(keys.resolve())
+
+
+def test_fly_on_a_tls_mission_without_its_keys_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    mission = _secure_mission(tmp_path)
+    res = run_cli("sim-bridge", "fly", str(mission), "--out", str(tmp_path / "run"),
+                  "--instance-base", "8", "--no-progress", timeout=60)  # fmt: skip
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "transport.keys_dir" in res.stderr and "companion keys" in res.stderr
+    assert not (tmp_path / "run" / "pids.json").exists()

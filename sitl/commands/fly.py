@@ -82,6 +82,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="emulator tick rate, 50..2000 (default: 250, or 100 in the automatic one-process "
         "mode)",
     )  # fmt: skip
+    p.add_argument(
+        "--secure", action="store_true",
+        help="authenticated mesh: Zenoh over mutual TLS with per-agent certificates and access "
+        "control (agent i publishes only its own keys, only the operator commands); the fleet "
+        "keys are created in DIR/keys unless the mission has [transport] security = \"tls\"",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no live progress table")
     p.add_argument("--no-plots", action="store_true", help="write report.json only")
     p.set_defaults(func=run)
@@ -114,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
         vehicles_in_one_process=args.vehicles_in_one_process,
         vehicle_tick_hz=args.vehicle_tick_hz,
         plots=not args.no_plots,
+        secure=args.secure,
     )
     result = fly(opts, echo=lambda s: print(s, flush=True))
     for line in summary_lines(result.report, result.out_dir, result.plots):
