@@ -137,6 +137,10 @@ def test_certified_agents_exchange_state_and_liveliness(fleet) -> None:
         assert _until(both, 10.0)
         assert tuple(m1.table()[2].state.pos_enu_m) == (0.0, 2.0, 0.0)
         assert tuple(m2.table()[1].state.pos_enu_m) == (1.0, 0.0, 0.0)
+        assert m1.alive() == {2}
+        m2.close()  # agent 2 leaves: its token's removal passes the access control too
+        assert _until(lambda: m1.alive() == set(), 5.0)
+        assert (2, False) in [(a, up) for a, up, _ in m1.poll_liveliness_events()]
 
 
 @pytest.mark.parametrize("who", ["no certificate", "another CA", "plain tcp"])
