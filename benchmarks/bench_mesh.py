@@ -12,6 +12,9 @@ watching every other agent. Measured in each agent over ``--duration`` s after a
 
 Usage: ``python benchmarks/bench_mesh.py [--agents 4] [--rate 50] [--duration 20] [--secure]``
 
+``--open-cost``: the start-up cost of the access-control list: build agent 1's config and open
+its session, plain and secure, for fleets of 4, 200 and 1000 agents.
+
 ``--secure``: the same over the authenticated mesh (``[transport] security = "tls"``): mutual
 TLS on ``tls/127.0.0.1`` with per-agent certificates of one fleet CA (made in a temporary
 folder by :func:`companion.mesh.security.generate_fleet_keys`) and the fleet's access control
@@ -153,6 +156,35 @@ def _lookup_us(fn, n: int = 2000) -> tuple[float, float]:
     return _pct(xs, 50), _pct(xs, 99)
 
 
+def open_cost(args: argparse.Namespace) -> int:
+    """The ``--open-cost`` measurement: time to build agent 1's session config and open it, plain
+    and secure (mTLS + the access-control list of an N-agent fleet), for N = 4, 200, 1000."""
+    import tempfile
+
+    import zenoh
+
+    from companion.mesh import MeshConfig
+    from companion.mesh.security import generate_fleet_keys, identity_in
+
+    with tempfile.TemporaryDirectory(prefix="bench_mesh_keys_") as tmp:
+        generate_fleet_keys(Path(tmp), [1])
+        for n in (4, 200, 1000):
+            row = []
+            for secure in (False, True):
+                scheme = "tls" if secure else "tcp"
+                cfg = MeshConfig(prefix="bench", mission="open", agent_id=1,
+                                 listen=[f"{scheme}/127.0.0.1:{args.base_port}"],
+                                 tls=identity_in(Path(tmp), "agent-1") if secure else None,
+                                 acl_ids=tuple(range(1, n + 1)))
+                t0 = time.perf_counter()
+                s = zenoh.open(cfg.zenoh_config())  # config (JSON5 + ACL) and open
+                row.append((time.perf_counter() - t0) * 1e3)
+                s.close()
+            print(f"bench_mesh --open-cost: {n} agents: session open plain {row[0]:.0f} ms, "
+                  f"secure {row[1]:.0f} ms")
+    return 0
+
+
 def flood(args: argparse.Namespace) -> int:
     """The ``--flood K`` measurement (see the module docstring)."""
     import zenoh
@@ -252,6 +284,8 @@ def main() -> int:
     ap.add_argument("--secure", action="store_true",
                     help="mutual TLS with per-agent certificates + access control")
     ap.add_argument("--keys", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--open-cost", action="store_true",
+                    help="measure the session open time, plain vs secure, 4/200/1000 agents")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--index", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--start-at", type=float, default=0.0, help=argparse.SUPPRESS)
@@ -261,6 +295,8 @@ def main() -> int:
         return 0
     if args.flood:
         return flood(args)
+    if args.open_cost:
+        return open_cost(args)
 
     keys: list[str] = []
     tmp = None
