@@ -237,6 +237,14 @@ class TransportSection(_Section):
                 'add endpoints = ["tcp/ROUTER:7447"] or use mode = "peer"',
             )
         if self.security == "tls":
+            if self.mode == "client":
+                # a router relays every agent's messages under its own identity: the receivers'
+                # access control (by certificate common name) needs direct peer links
+                raise MissionFieldError(
+                    "transport.mode",
+                    'client mode (through a router) is not supported with security = "tls"',
+                    'use mode = "peer" (direct links) or security = "none"',
+                )
             for i, ep in enumerate(self.endpoints):
                 if not ep.startswith("tls/"):
                     raise MissionFieldError(

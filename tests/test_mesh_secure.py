@@ -295,3 +295,13 @@ def test_fly_on_a_tls_mission_without_its_keys_is_one_line_and_exit_2(tmp_path: 
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert "transport.keys_dir" in res.stderr and "companion keys" in res.stderr
     assert not (tmp_path / "run" / "pids.json").exists()
+
+
+def test_tls_in_client_mode_is_refused(tmp_path: Path) -> None:
+    """Through a router every sample would arrive under the router's identity."""
+    extra = 'mode = "client"\nendpoints = ["tls/10.0.0.1:7447"]\n'
+    mission = _secure_mission(tmp_path, extra=extra)
+    text = mission.read_text().replace('mode = "peer"\n', "", 1)
+    mission.write_text(text)
+    r = run_cli("companion", "check", str(mission))
+    assert r.returncode == 2 and "transport.mode" in r.stderr and "peer" in r.stderr, r.stderr
