@@ -7,7 +7,12 @@ link. On top, every session enforces an access-control list on what it *receives
 the identity ``agent-<i>`` may publish only ``<base>/agent/<i>/**`` and declare only the
 liveliness token ``<base>/alive/<i>``; only an operator identity may publish ``<base>/cmd``.
 Samples that break the rule are dropped by the receiving Zenoh session before any callback
-(an agent never trusts the sender's own configuration).
+(an agent never trusts the sender's own configuration). Which side enforces what, as measured
+(tests/test_mesh_secure.py): ``egress`` rules run in the *sending* session, so they only bind
+an honest sender (an attacker with a valid agent certificate simply leaves them out); the
+``ingress`` rules of the *receiving* session are the protection, and they hold against a sender
+with no access control at all. In peer mode (zenoh >= 1.9 peers do not relay, gossip off) a
+sample arrives on a direct link from its sender, so the link's certificate names the sender.
 
 File names in a keys directory (:func:`generate_fleet_keys`):
 
