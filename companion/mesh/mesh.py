@@ -257,6 +257,11 @@ def mesh_config_for(
     tls = mesh_identity(mission, own, keys_dir, operator)
     scheme = "tcp" if tls is None else "tls"
     if tls is not None:
+        if t.mode != "peer":
+            raise UserError(
+                f"{src}: transport.mode: a secure mesh needs direct peer links (a router would "
+                'relay every agent under its own identity); use mode = "peer"'
+            )
         bad = [e for e in t.endpoints if not e.startswith("tls/")]
         if bad:
             raise UserError(
