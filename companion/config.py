@@ -171,6 +171,8 @@ class PhasesSection(_Section):
     land_descent_speed_mps: float = Field(0.7, gt=0.0, le=2.0)
     land_handover_alt_m: float = Field(1.0, ge=0.3, le=20.0)
     land_descent_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
+    # SIGTERM/SIGHUP/SIGINT to `companion run` with the vehicle airborne: autopilot Hold or Land
+    on_signal: Literal["hold", "land"] = "hold"
 
 
 class MotionSection(_Section):
@@ -186,6 +188,8 @@ class TransportSection(_Section):
     lease_ms: int = Field(1000, ge=100, le=60000)
     stale_after_ms: int = Field(250, ge=10, le=60000)
     lost_after_ms: int = Field(1000, ge=10, le=600000)
+    # operator commands: accepted within this of the receiver's clock, once per nonce
+    command_window_ms: int = Field(5000, ge=100, le=600000)
 
     @field_validator("endpoints")
     @classmethod

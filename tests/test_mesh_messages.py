@@ -145,7 +145,7 @@ def test_encode_state_refuses_what_receivers_would_drop(kw):
 
 
 def test_command_round_trip_and_names():
-    c = Command(CommandKind.LAND, sender=0, target=2, seq=7, t_ns=123)
+    c = Command(CommandKind.LAND, sender=0, target=2, seq=7, t_ns=123, nonce=2**64 - 1)
     b = encode_command(c)
     assert len(b) == COMMAND_SIZE
     d = decode_command(b)
@@ -162,8 +162,9 @@ def test_command_round_trip_and_names():
     "payload, reason",
     [
         (b"\x01\x02", DecodeReason.SIZE),
-        (b"\x02" + bytes(COMMAND_SIZE - 1), DecodeReason.VERSION),
-        (b"\x01\x09" + bytes(COMMAND_SIZE - 2), DecodeReason.FIELD),
+        (b"\x03" + bytes(COMMAND_SIZE - 1), DecodeReason.VERSION),
+        (b"\x02\x09" + bytes(COMMAND_SIZE - 2), DecodeReason.FIELD),
+        (b"\x01\x02" + bytes(22), DecodeReason.OBSOLETE),  # version 1 (24 bytes, no nonce)
     ],
 )
 def test_decode_command_rejects_with_reason(payload, reason):

@@ -45,10 +45,14 @@ from companion.errors import UserError
 from companion.mesh.messages import (
     AgentState,
     Command,
+    CommandGate,
+    CommandVerdict,
     DecodeError,
+    DecodeReason,
     decode_command,
     encode_command,
     encode_state,
+    new_nonce,
     parse_command_name,
 )
 from companion.mesh.table import NeighbourTable, PeerView
@@ -81,6 +85,8 @@ class MeshConfig:
     ``stale_after_ms`` / ``lost_after_ms``: neighbour table classification thresholds.
     ``max_future_ms``: a state whose sender time is further ahead of this host's wall clock is
     dropped (the agents' clocks must agree within it: NTP or GNSS time).
+    ``command_window_ms``: an operator command is acted on only if its sender time is within
+    this of the receiver's wall clock, and only once per nonce (:class:`CommandGate`).
     """
 
     prefix: str
@@ -96,6 +102,7 @@ class MeshConfig:
     scouting_delay_ms: int = 50
     timestamping: bool = False
     max_future_ms: int = 2000
+    command_window_ms: int = 5000
 
     def __post_init__(self) -> None:
         for chunk in self.prefix.split("/"):
@@ -111,6 +118,8 @@ class MeshConfig:
             raise ValueError("need 0 < stale_after_ms <= lost_after_ms")
         if self.max_future_ms <= 0:
             raise ValueError("max_future_ms must be > 0")
+        if self.command_window_ms <= 0:
+            raise ValueError("command_window_ms must be > 0")
 
     # key expressions
     @property
@@ -222,6 +231,7 @@ def mesh_config_for(
             lease_ms=int(t.lease_ms),
             stale_after_ms=int(t.stale_after_ms),
             lost_after_ms=int(t.lost_after_ms),
+            command_window_ms=int(getattr(t, "command_window_ms", 5000)),
         )
     except ValueError as exc:
         raise UserError(f"{src}: transport: {exc}; fix the mission name or [transport]") from None
@@ -314,11 +324,14 @@ class Mesh:
                 "commands_received",
                 "commands_malformed",
                 "commands_duplicate",
+                "commands_stale",
+                "commands_future",
+                "commands_obsolete",
                 "callback_errors",
             ),
             0,
         )
-        self._seen_cmds: collections.deque[tuple[int, int, int]] = collections.deque(maxlen=256)
+        self._cmd_gate = CommandGate(cfg.command_window_ms * 1_000_000)
         self._alive_events: collections.deque[tuple[int, bool, int]] = collections.deque(maxlen=256)
         self._subs: list[Any] = []
         self._pub: Any = None
@@ -513,14 +526,16 @@ class Mesh:
     def send_command(self, cmd: str, target: int = 0, repeats: int = 1) -> Command:
         """Send an operator command ("start", "land", "abort") to ``target`` (0 = everyone).
 
-        The same message is put ``repeats`` times (receivers drop the duplicates), which covers
-        a lost sample under DROP congestion control. Raises ValueError for an unknown command.
+        The same message (one random nonce, sender time now) is put ``repeats`` times
+        (receivers act on it once and count the rest in ``commands_duplicate``), which covers a
+        lost sample under DROP congestion control. Raises ValueError for an unknown command.
         """
         kind = parse_command_name(cmd)
         with self._lock:
             self._cmd_seq += 1
             seq = self._cmd_seq
-        c = Command(kind=kind, sender=self.agent_id, target=target, seq=seq, t_ns=time.time_ns())
+        c = Command(kind=kind, sender=self.agent_id, target=target, seq=seq,
+                    t_ns=time.time_ns(), nonce=new_nonce())
         payload = encode_command(c)
         if not self._check_usable():
             return c
@@ -539,7 +554,12 @@ class Mesh:
         return c
 
     def poll_command_messages(self) -> list[Command]:
-        """Commands received since the last poll that apply to this agent (oldest first)."""
+        """Commands received since the last poll that apply to this agent (oldest first).
+
+        Dropped and counted: malformed (``commands_malformed``), version 1 (no nonce:
+        ``commands_obsolete``), sender time outside ``command_window_ms`` of this host's wall
+        clock (``commands_stale`` / ``commands_future``), a (sender, nonce) already accepted
+        (``commands_duplicate``: repeats and replays). The nonce memory is bounded."""
         with self._poll_lock:
             return self._poll_commands_locked()
 
@@ -556,14 +576,14 @@ class Mesh:
                 break
             try:
                 c = decode_command(sample.payload.to_bytes())
-            except DecodeError:
-                self._bump("commands_malformed")
+            except DecodeError as exc:
+                obsolete = exc.reason == DecodeReason.OBSOLETE
+                self._bump("commands_obsolete" if obsolete else "commands_malformed")
                 continue
-            key = (c.sender, c.seq, c.t_ns)
-            if key in self._seen_cmds:
-                self._bump("commands_duplicate")
+            verdict = self._cmd_gate.check(c, time.time_ns())
+            if verdict != CommandVerdict.ACCEPT:
+                self._bump(f"commands_{verdict}")
                 continue
-            self._seen_cmds.append(key)
             self._bump("commands_received")
             if self.agent_id == 0 or c.applies_to(self.agent_id):
                 out.append(c)

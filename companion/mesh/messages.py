@@ -15,15 +15,23 @@ State message, version 1, 72 bytes (``STATE_FORMAT``)::
     24     24   3 f64 pos_enu_m    (mission ENU frame, metres)
     48     24   3 f64 vel_enu_mps  (mission ENU frame, m/s)
 
-Command message, version 1, 24 bytes (``COMMAND_FORMAT``)::
+Command message, version 2, 32 bytes (``COMMAND_FORMAT``)::
 
-    0 u8 version, 1 u8 command code, 2 u16 reserved (0), 4 u32 sender id (0 = operator),
-    8 u32 target id (0 = every agent), 12 u32 seq, 16 i64 t_ns (sender time, ns, UNIX epoch)
+    0 u8 version (= COMMAND_VERSION), 1 u8 command code, 2 u16 reserved (0),
+    4 u32 sender id (0 = operator), 8 u32 target id (0 = every agent), 12 u32 seq,
+    16 i64 t_ns (sender time, ns since the UNIX epoch), 24 u64 nonce (random, per command)
+
+The receiver accepts a command only inside its freshness window around its own wall clock and
+only once per (sender, nonce): see :class:`CommandGate`. Version 1 (24 bytes, no nonce, the
+format before issue 11) is refused with reason ``obsolete`` (:data:`OBSOLETE_COMMAND_SIZE`):
+a captured version-1 command could be replayed forever.
 """
 
 from __future__ import annotations
 
+import heapq
 import math
+import secrets
 import struct
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -37,10 +45,12 @@ STATE_FORMAT = "<BBHIQq3d3d"
 _STATE = struct.Struct(STATE_FORMAT)
 STATE_SIZE = _STATE.size  # 72
 
-COMMAND_VERSION = 1
-COMMAND_FORMAT = "<BBHIIIq"
+COMMAND_VERSION = 2
+COMMAND_FORMAT = "<BBHIIIqQ"
 _COMMAND = struct.Struct(COMMAND_FORMAT)
-COMMAND_SIZE = _COMMAND.size  # 24
+COMMAND_SIZE = _COMMAND.size  # 32
+OBSOLETE_COMMAND_VERSION = 1  # 24 bytes, no nonce: refused (reason "obsolete")
+OBSOLETE_COMMAND_SIZE = 24
 
 _PHASES = frozenset(int(p) for p in Phase)
 _HEALTH_MASK = 0
@@ -60,6 +70,7 @@ class DecodeReason:
     MISKEYED = "miskeyed"  # agent id in the payload differs from the id in the key
     NONFINITE = "nonfinite"  # NaN or infinity in position or velocity
     FIELD = "field"  # a field out of its range (unknown phase, health bit, command, zero id)
+    OBSOLETE = "obsolete"  # a version-1 command (no nonce, replayable): refused
 
 
 class DecodeError(ValueError):
@@ -194,13 +205,18 @@ COMMAND_NAMES = {k: k.name.lower() for k in CommandKind}  # CommandKind -> "star
 
 @dataclass(frozen=True)
 class Command:
-    """An operator command. ``sender`` 0 = the ground/operator; ``target`` 0 = every agent."""
+    """An operator command. ``sender`` 0 = the ground/operator; ``target`` 0 = every agent.
+
+    ``t_ns``: sender wall time (ns since the UNIX epoch); ``nonce``: random 64-bit number, new
+    for every command (:func:`new_nonce`); a receiver acts on one (sender, nonce) once.
+    """
 
     kind: CommandKind
     sender: int = 0
     target: int = 0
     seq: int = 0
     t_ns: int = 0
+    nonce: int = 0
 
     @property
     def name(self) -> str:
@@ -222,14 +238,23 @@ def parse_command_name(name: str) -> CommandKind:
         ) from None
 
 
+def new_nonce() -> int:
+    """A fresh random 64-bit command nonce (from the OS CSPRNG)."""
+    return secrets.randbits(64)
+
+
 def encode_command(c: Command) -> bytes:
-    """Encode ``c`` as the 24-byte version-1 command message (ValueError if a field overflows)."""
+    """Encode ``c`` as the 32-byte version-2 command message (ValueError if a field overflows)."""
     for name, value in (("sender", c.sender), ("target", c.target), ("seq", c.seq)):
         if not 0 <= value <= _U32_MAX:
             raise ValueError(f"{name} {value} outside 0..{_U32_MAX}")
     if not _I64_MIN <= c.t_ns <= _I64_MAX:
         raise ValueError(f"t_ns {c.t_ns} outside int64")
-    return _COMMAND.pack(COMMAND_VERSION, int(c.kind), 0, c.sender, c.target, c.seq, c.t_ns)
+    if not 0 <= c.nonce <= _U64_MAX:
+        raise ValueError(f"nonce {c.nonce} outside 0..{_U64_MAX}")
+    return _COMMAND.pack(
+        COMMAND_VERSION, int(c.kind), 0, c.sender, c.target, c.seq, c.t_ns, c.nonce
+    )
 
 
 def decode_command(data: bytes | bytearray | memoryview) -> Command:
@@ -238,13 +263,78 @@ def decode_command(data: bytes | bytearray | memoryview) -> Command:
         n = len(data)
     except TypeError as exc:
         raise DecodeError(DecodeReason.SIZE, f"payload of type {type(data).__name__}") from exc
+    if n == OBSOLETE_COMMAND_SIZE and data[0] == OBSOLETE_COMMAND_VERSION:
+        raise DecodeError(
+            DecodeReason.OBSOLETE, "version-1 command (no nonce, replayable): update the sender"
+        )
     if n != COMMAND_SIZE:
         raise DecodeError(DecodeReason.SIZE, f"{n} bytes, expected {COMMAND_SIZE}")
     if data[0] != COMMAND_VERSION:
         raise DecodeError(DecodeReason.VERSION, f"version {data[0]}, expected {COMMAND_VERSION}")
-    _, code, _, sender, target, seq, t_ns = _COMMAND.unpack(data)
+    _, code, _, sender, target, seq, t_ns, nonce = _COMMAND.unpack(data)
     try:
         kind = CommandKind(code)
     except ValueError:
         raise DecodeError(DecodeReason.FIELD, f"unknown command code {code}") from None
-    return Command(kind=kind, sender=sender, target=target, seq=seq, t_ns=t_ns)
+    return Command(kind=kind, sender=sender, target=target, seq=seq, t_ns=t_ns, nonce=nonce)
+
+
+class CommandVerdict:
+    """Outcomes of :meth:`CommandGate.check` (plain strings, usable in counter names)."""
+
+    ACCEPT = "accept"
+    STALE = "stale"  # sender time older than the window (a late replay or a very late sample)
+    FUTURE = "future"  # sender time ahead of the window (a pre-dated forgery or a clock fault)
+    DUPLICATE = "duplicate"  # (sender, nonce) already accepted: a repeat or a replay
+
+
+class CommandGate:
+    """Freshness window and nonce memory of a command receiver (pure: the time comes in).
+
+    A command is accepted once: its sender time ``t_ns`` must be within ``window_ns`` of the
+    receiver's wall clock ``now_wall_ns`` (either side; the clocks must agree within the window:
+    NTP or GNSS time), and its (sender, nonce) must not have been accepted before. A replay
+    later than the window is stale; one inside the window is a duplicate.
+
+    Memory is bounded: accepted nonces are kept only while their command is inside the window,
+    and at most ``max_nonces`` of them. When a flood fills the memory, the oldest entries are
+    forgotten and the acceptance floor rises to the newest forgotten sender time: a command not
+    newer than that floor is refused as stale, so a forgotten nonce can never be replayed.
+    """
+
+    def __init__(self, window_ns: int, max_nonces: int = 4096) -> None:
+        if window_ns <= 0 or max_nonces <= 0:
+            raise ValueError("window_ns and max_nonces must be > 0")
+        self.window_ns = int(window_ns)
+        self.max_nonces = int(max_nonces)
+        self._seen: dict[tuple[int, int], int] = {}  # (sender, nonce) -> t_ns, insertion order
+        self._by_time: list[tuple[int, tuple[int, int]]] = []  # heap of (t_ns, key)
+        self._floor_ns = _I64_MIN
+
+    def __len__(self) -> int:
+        return len(self._seen)
+
+    def check(self, c: Command, now_wall_ns: int) -> str:
+        """Accept (and remember) ``c`` at receiver wall time ``now_wall_ns`` (ns, UNIX epoch),
+        or say why not; returns a :class:`CommandVerdict` value."""
+        self._expire(now_wall_ns - self.window_ns)
+        if c.t_ns < now_wall_ns - self.window_ns or c.t_ns <= self._floor_ns:
+            return CommandVerdict.STALE
+        if c.t_ns > now_wall_ns + self.window_ns:
+            return CommandVerdict.FUTURE
+        key = (c.sender, c.nonce)
+        if key in self._seen:
+            return CommandVerdict.DUPLICATE
+        self._seen[key] = c.t_ns
+        heapq.heappush(self._by_time, (c.t_ns, key))
+        while len(self._seen) > self.max_nonces:
+            t, old = heapq.heappop(self._by_time)
+            self._seen.pop(old, None)
+            self._floor_ns = max(self._floor_ns, t)
+        return CommandVerdict.ACCEPT
+
+    def _expire(self, older_than_ns: int) -> None:
+        heap = self._by_time
+        while heap and heap[0][0] < older_than_ns:
+            _, old = heapq.heappop(heap)
+            self._seen.pop(old, None)
