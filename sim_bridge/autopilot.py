@@ -161,6 +161,12 @@ class Autopilot:
         self._takeoff_target: np.ndarray | None = None  # NED position target of a takeoff
         self._rtl_stage = ""
         self._guided_stopped = False
+        self.peer_heartbeat_s: dict[int, float] = {}  # HEARTBEAT sender sysid -> last time (s)
+        self.gcs_failsafe = False  # ArduPilot GCS failsafe latched (until the heartbeat is back)
+
+    def peer_heartbeat(self, sysid: int, now_s: float) -> None:
+        """A HEARTBEAT from system ``sysid`` (a GCS or companion) arrived at ``now_s``."""
+        self.peer_heartbeat_s[int(sysid)] = now_s
 
     # ------------------------------------------------------------------ reporting
     def drain_events(self) -> tuple[bool, list[StatusText]]:
@@ -430,6 +436,9 @@ class Autopilot:
         self._check_ground(now_s)
         if not self.armed:
             self._guid.yaw = state.yaw_ned_rad
+            return Output(np.zeros(3), state.yaw_ned_rad, False)
+        self.flav.link_failsafe(self, now_s)
+        if not self.armed:  # the failsafe disarmed a landed vehicle
             return Output(np.zeros(3), state.yaw_ned_rad, False)
         out = self.flav.mode_output(self, now_s, dt)
         if out is not None:

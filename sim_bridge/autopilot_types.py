@@ -112,6 +112,7 @@ class Counters:
     setpoints_rejected: int = 0
     offboard_losses: int = 0
     guided_timeouts: int = 0
+    gcs_failsafes: int = 0  # ArduPilot FS_GCS_ENABLE: the GCS (companion) heartbeat was lost
     auto_disarms: int = 0
 
 

@@ -335,6 +335,7 @@ class Endpoint:
 
     def _on_heartbeat(self, lk: Link, msg) -> None:
         self.counters["peer_heartbeats"] += 1
+        self.autopilot.peer_heartbeat(msg.get_srcSystem(), self._now)
 
     def _on_command_long(self, lk: Link, msg) -> None:
         if not self._for_me(msg):

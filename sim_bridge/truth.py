@@ -9,7 +9,9 @@ it writes, at ``rate_hz`` (20 Hz by default):
 - then ``{"type": "truth", "t": UNIX time s, "sim_t": vehicle clock s, "pos": [e, n, u] m,
   "vel": [ve, vn, vu] m/s, "est_pos": [...], "est_vel": [...]}``: true position and velocity
   (ENU from the vehicle's home) and what the autopilot's estimate reported at that moment
-  (same frame).
+  (same frame), plus, when the vehicle gives them, ``"armed"`` (bool), ``"mode"`` (the
+  autopilot's mode name) and ``"landed"`` (its land detector's verdict): the fault tests and the
+  fault campaign read "landed and disarmed" from here, not from the companion.
 
 Positions are relative to the vehicle's own home; the header's geodetic home converts them to
 any frame (``sitl.report`` converts them to the mission's ENU about its origin). ``t`` is
@@ -57,8 +59,10 @@ class TruthLog:
         return self._f is not None and sim_t >= self._next_s
 
     def write(self, sim_t: float, pos_enu: np.ndarray, vel_enu: np.ndarray,
-              est_pos_enu: np.ndarray, est_vel_enu: np.ndarray) -> None:
-        """Write one line (ENU m, m/s from home) and schedule the next one."""
+              est_pos_enu: np.ndarray, est_vel_enu: np.ndarray,
+              status: dict[str, Any] | None = None) -> None:
+        """Write one line (ENU m, m/s from home; ``status``: armed / mode / landed) and
+        schedule the next one."""
         if self._f is None:
             return
         now = self._clock()
@@ -67,7 +71,7 @@ class TruthLog:
             self._next_s = sim_t + self.period_s
         self._write({"type": "truth", "t": round(now, 4), "sim_t": round(sim_t, 4),
                      "pos": _r(pos_enu), "vel": _r(vel_enu), "est_pos": _r(est_pos_enu),
-                     "est_vel": _r(est_vel_enu)})
+                     "est_vel": _r(est_vel_enu), **(status or {})})
         self.lines += 1
         if now >= self._next_flush:
             self._f.flush()

@@ -104,6 +104,7 @@ def test_set_mode_through_the_machine_reports_the_custom_mode(name: str) -> None
 # ---------------------------------------------------------------------- PX4 rules
 def test_px4_offboard_needs_a_setpoint_stream_and_falls_back_to_hold() -> None:
     a = autopilot("px4")
+    a.params.set("COM_OBL_RC_ACT", 5)  # Hold (the default without RC is Return)
     res = a.set_mode(0.1, 1, 6, 0)
     assert res.code == ap.TEMPORARILY_REJECTED
     assert "Offboard" in res.text and a.mode == "HOLD"

@@ -98,6 +98,7 @@ def test_offboard_refused_without_setpoint_stream_then_accepted() -> None:
 
 def test_offboard_loss_goes_to_hold_after_com_of_loss_t_and_holds_altitude() -> None:
     s = Sim()
+    s.ap.params.set("COM_OBL_RC_ACT", 5)  # Hold (the default without RC is Return)
     s.fly_to_hover()
     s.run(0.2, accel(0, 0, 0))
     assert s.ap.set_mode(s.t, 1, 6).ok

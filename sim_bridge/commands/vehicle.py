@@ -53,6 +53,9 @@ def add_vehicle_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", default="0", metavar="N",
                    help="seed of the estimate errors and of the response's realisation bias "
                    "(default 0; each vehicle's are derived from it and its instance)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set an autopilot parameter at boot, like a saved parameter (repeat for "
+                   "more), e.g. --param COM_OBL_RC_ACT=4 (PX4: land on offboard loss)")
 
 
 def _int(value: str | None, option: str, lo: int, hi: int, fix: str) -> int:
@@ -99,10 +102,36 @@ def vehicle_options(args: argparse.Namespace) -> dict:
         raise UserError(f"--estimate: {args.estimate!r} unknown; use one of "
                         f"{', '.join(ESTIMATES)}")
     seed = _int(args.seed, "--seed", 0, 999999, "give an integer 0..999999")
-    return {"autopilot": args.autopilot, "home": home, "response": args.response,
+    params = parse_params(getattr(args, "param", []) or [], args.autopilot)
+    return {"params": params, "autopilot": args.autopilot, "home": home, "response": args.response,
             "gcs_port": gcs, "tick_hz": tick, "response_bias": bias,
             "estimate": args.estimate, "seed": seed,
             "timing": args.timing}
+
+
+def parse_params(items: list[str], autopilot: str) -> list[tuple[str, float]]:
+    """``--param NAME=VALUE`` items -> [(name, value)], checked against ``autopilot``'s table
+    (UserError naming the item: unknown name, not a number, out of range)."""
+    from sim_bridge.params import ParamTable
+
+    table = ParamTable.for_autopilot(autopilot, 1)
+    out: list[tuple[str, float]] = []
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        p = table.param(name)
+        if not sep or p is None:
+            raise UserError(f"--param {item!r}: no {autopilot} parameter {name!r}; give "
+                            "NAME=VALUE with a parameter the emulator has, e.g. "
+                            + ("COM_OBL_RC_ACT=4" if autopilot == "px4" else "FS_GCS_ENABLE=5"))
+        try:
+            value = float(text)
+        except ValueError:
+            raise UserError(f"--param {item!r}: {text!r} is not a number") from None
+        if not table.set(name, value):
+            raise UserError(f"--param {item!r}: outside {p.minimum:g}..{p.maximum:g}")
+        out.append((name, value))
+    return out
 
 
 def parse_response_bias(text: str) -> tuple[float, float, float] | None:
@@ -181,6 +210,8 @@ def open_vehicles(instances: list[int], opts: dict, homes: list | None = None,
                                             estimate=opts["estimate"],
                                             seed=opts["seed"], truth_log=truth,
                                             timing=opts.get("timing", "fast"), serial=serial))
+                for name, value in opts.get("params", []):
+                    made[-1].params.set(name, value)
             except OSError as exc:
                 if serial is not None and exc.filename == opts["serial_path"]:
                     raise UserError(f"--serial: {exc.filename}: cannot open ({exc.strerror}); "

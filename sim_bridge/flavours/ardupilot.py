@@ -3,7 +3,10 @@
 ArduCopter mode numbers (STABILIZE 0 at boot, ALT_HOLD 2, GUIDED 4, LOITER 5, RTL 6, LAND 9,
 POSHOLD 16, BRAKE 17) as custom_mode; setpoints only in GUIDED; acceleration setpoints ignored
 while landed (NAV_TAKEOFF in GUIDED first); velocity/acceleration targets older than
-GUID_TIMEOUT are zeroed (the vehicle stops and hovers, still GUIDED); LAND disarms on touchdown;
+GUID_TIMEOUT are zeroed (the vehicle stops and hovers, still GUIDED: ArduCopter's default on a
+lost companion); the GCS failsafe (FS_GCS_ENABLE, default 0 = off) watches the HEARTBEAT of
+system SYSID_MYGCS once seen and after FS_GCS_TIMEOUT without it switches to RTL (1, 2, 3, 6)
+or LAND (4, 5, 7), disarms a landed vehicle and lets a LAND go on; LAND disarms on touchdown;
 DISARM_DELAY auto-disarm on the ground. Without RC, the pilot modes (STABILIZE, ALT_HOLD,
 POSHOLD, LOITER, BRAKE) hold position when airborne. PSC_*/WPNAV_* gains and limits (cm, cm/s
 parameters); int32 parameters cast to float on the wire; the ardupilotmega dialect; nothing
@@ -27,6 +30,7 @@ from sim_bridge.autopilot_types import (
     FRAME_LOCAL_OFFSET_NED,
     G_MPS2,
     IDLE_DOWN_ACCEL_MPS2,
+    SEV_CRITICAL,
     TM_FORCE,
     Output,
     Result,
@@ -147,6 +151,8 @@ def _ardupilot_defaults(sysid: int) -> list[Param]:
         Param("PSC_VELZ_P", f, 5.0, 1.0, 8.0),
         Param("ANGLE_MAX", i, 3000, 1000, 8000),  # cdeg
         Param("FS_GCS_ENABLE", i, 0, 0, 7),
+        Param("FS_GCS_TIMEOUT", f, 5.0, 2.0, 120.0),  # s
+        Param("SYSID_MYGCS", i, 255, 1, 255),  # the GCS whose HEARTBEAT the failsafe watches
     ]
 
 
@@ -312,6 +318,35 @@ class ArduPilotFlavour(Flavour):
         if mode == "GUIDED":
             ap._guid.pos = ap._state.pos_ned_m.copy()
             ap._guided_stopped = False
+
+    def link_failsafe(self, ap: Autopilot, now_s: float) -> None:
+        """ArduCopter's GCS failsafe (``Copter::failsafe_gcs_check``): off with FS_GCS_ENABLE 0
+        or before the first HEARTBEAT of SYSID_MYGCS; else latched once that HEARTBEAT is older
+        than FS_GCS_TIMEOUT (cleared when it is back): a landed vehicle disarms, a LAND goes on,
+        otherwise RTL (1 RTL, 2 continue-mission, 3 SmartRTL-or-RTL, 6 DO_LAND_START-or-RTL: the
+        emulator has no mission nor SmartRTL path) or LAND (4 SmartRTL-or-Land, 5 Land, 7
+        Brake-then-Land)."""
+        action = int(ap._p("FS_GCS_ENABLE"))
+        seen = ap.peer_heartbeat_s.get(int(ap._p("SYSID_MYGCS")))
+        if action == 0 or seen is None:
+            return
+        if now_s - seen <= ap._p("FS_GCS_TIMEOUT"):
+            ap.gcs_failsafe = False
+            return
+        if ap.gcs_failsafe:
+            return
+        ap.gcs_failsafe = True
+        ap.counters.gcs_failsafes += 1
+        if ap._state.on_ground:
+            ap._say(SEV_CRITICAL, "GCS Failsafe - Disarming")
+            ap._do_disarm(now_s, "Disarming motors")
+            return
+        if ap.mode == "LAND":
+            ap._say(SEV_CRITICAL, "GCS Failsafe - Continuing Landing")
+            return
+        mode = "LAND" if action in (4, 5, 7) else "RTL"
+        ap._say(SEV_CRITICAL, "GCS Failsafe")
+        ap._set_mode(mode, now_s)
 
     def mode_output(self, ap: Autopilot, now_s: float, dt_s: float) -> Output | None:
         """GUIDED: the take-off, then the guided target with the GUID_TIMEOUT failsafe."""

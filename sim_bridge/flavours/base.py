@@ -204,6 +204,11 @@ class Flavour(ABC):
         """The command of an armed ``ap`` in a flavour-specific mode (PX4 OFFBOARD/TAKEOFF,
         ArduPilot GUIDED, including their failsafes), None for the shared modes."""
 
+    def link_failsafe(self, ap: Autopilot, now_s: float) -> None:
+        """Ground-station / companion link failsafe of an armed ``ap`` (default: none; PX4's
+        offboard loss is part of OFFBOARD in :meth:`mode_output`)."""
+        return None
+
     @abstractmethod
     def auto_disarm(self, ap: Autopilot, now_s: float) -> None:
         """Auto-disarm policy of an armed ``ap`` that has been landed since

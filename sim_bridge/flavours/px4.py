@@ -2,10 +2,14 @@
 
 Modes HOLD (AUTO.LOITER, the boot mode), TAKEOFF (AUTO.TAKEOFF), LAND (AUTO.LAND), RTL
 (AUTO.RTL) and OFFBOARD; custom_mode = main << 16 | sub << 24. Offboard is refused
-(TEMPORARILY_REJECTED) without a valid setpoint newer than COM_OF_LOSS_T and left for HOLD when
-the stream stops for longer than that. Auto-disarm after COM_DISARM_PRFLT without takeoff and
-COM_DISARM_LAND after landing. MPC_* gains in the loops; int32 parameters byte-wise on the
-wire; the common dialect; PX4's default "onboard" (API) and "normal" (GCS) stream profiles.
+(TEMPORARILY_REJECTED) without a valid setpoint newer than COM_OF_LOSS_T; when the stream stops
+for longer than that, the offboard-loss failsafe acts as PX4's commander does without RC
+(``Failsafe::checkModeFallback``): COM_OBL_RC_ACT 3 Return, 4 Land, 5 Hold, 6 Terminate / 7
+Disarm (motors off); 0-2 (Position, Altitude, Stabilized, default 0) need manual control, which
+the emulator never has, so NAV_RCL_ACT decides (1 Hold, 2 Return: the default, 3 Land, 5/6
+motors off, 7 Hold; 0: Position cannot run, Return). Auto-disarm after COM_DISARM_PRFLT without
+takeoff and COM_DISARM_LAND after landing. MPC_* gains in the loops; int32 parameters byte-wise
+on the wire; the common dialect; PX4's default "onboard" (API) and "normal" (GCS) stream profiles.
 Frames: local NED from home (m, m/s, rad).
 """
 
@@ -131,6 +135,7 @@ def _px4_defaults(sysid: int) -> list[Param]:
         Param("MIS_TAKEOFF_ALT", f, 2.5, 0.0, 100.0),
         Param("COM_OF_LOSS_T", f, 1.0, 0.0, 60.0),
         Param("COM_OBL_RC_ACT", i, 0, 0, 7),
+        Param("NAV_RCL_ACT", i, 2, 0, 7),  # manual control loss action (PX4 default Return)
         Param("COM_DISARM_LAND", f, 2.0, -1.0, 20.0),
         Param("COM_DISARM_PRFLT", f, 10.0, -1.0, 20.0),
         Param("COM_RC_IN_MODE", i, 1, 0, 4),
@@ -341,17 +346,40 @@ class Px4Flavour(Flavour):
             ap._takeoff_target = None
 
     def mode_output(self, ap: Autopilot, now_s: float, dt_s: float) -> Output | None:
-        """OFFBOARD (with the offboard-loss failsafe to HOLD) and TAKEOFF."""
+        """OFFBOARD (with the offboard-loss failsafe, :meth:`offboard_loss_action`) and
+        TAKEOFF."""
         if ap.mode == "OFFBOARD":
             if not self.offboard_signal(ap, now_s):
                 ap.counters.offboard_losses += 1
-                ap._say(SEV_CRITICAL, "Failsafe: offboard control signal lost, Hold")
-                ap._set_mode("HOLD", now_s)
+                action = self.offboard_loss_action(ap)
+                if action == "DISARM":
+                    ap._say(SEV_CRITICAL, "Failsafe: offboard control signal lost, Disarm")
+                    ap._do_disarm(now_s, "Disarmed by failsafe")
+                    ap._set_mode("HOLD", now_s)
+                else:
+                    label = {"RTL": "Return", "LAND": "Land", "HOLD": "Hold"}[action]
+                    ap._say(SEV_CRITICAL, f"Failsafe: offboard control signal lost, {label}")
+                    ap._set_mode(action, now_s)
                 return ap.update(now_s, ap._state)
             return self._offboard_output(ap)
         if ap.mode == "TAKEOFF":
             return self._takeoff_mode_output(ap, now_s)
         return None
+
+    @staticmethod
+    def offboard_loss_action(ap: Autopilot) -> str:
+        """The mode the offboard-loss failsafe switches to: "RTL", "LAND", "HOLD", or "DISARM"
+        (motors off: Terminate / Disarm), from COM_OBL_RC_ACT and, for the manual-control
+        fallbacks 0-2 (there is never RC here), NAV_RCL_ACT."""
+        obl = int(ap._p("COM_OBL_RC_ACT"))
+        by_obl = {3: "RTL", 4: "LAND", 5: "HOLD", 6: "DISARM", 7: "DISARM"}
+        if obl in by_obl:
+            return by_obl[obl]
+        rcl = int(ap._p("NAV_RCL_ACT"))
+        # NAV_RCL_ACT 0 (disabled): no action, but Position mode cannot run without manual
+        # control, so the final can-run check returns
+        return {1: "HOLD", 2: "RTL", 3: "LAND", 5: "DISARM", 6: "DISARM", 7: "HOLD"}.get(
+            rcl, "RTL")
 
     def _offboard_output(self, ap: Autopilot) -> Output:
         sp = ap.setpoint
