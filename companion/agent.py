@@ -30,11 +30,20 @@ is observe -> decide -> act (:mod:`companion.step`):
 Slow one-shot actions (connect, arm, take-off, offboard start, land, hold) run as separate
 tasks; the loop keeps its rate meanwhile. The vehicle link's own watchdog thread replaces an
 acceleration that is not refreshed within 0.3 s by zero velocity (controller stall).
+
+Signals (SIGTERM, SIGHUP, SIGINT): the loop stops at its next step; if the vehicle is airborne
+under the companion's control (TAKEOFF to HOLD, or the controlled descent of LAND) the agent
+first asks the autopilot for ``phases.on_signal`` (``"hold"``: Hold / LOITER; ``"land"``:
+LAND, then the autopilot disarms; always LAND during a landing), publishes its state as
+ABORTED (the peers leave the formation and land), logs a ``signal`` event, writes the summary
+and exits 1. A second signal while that runs exits at once (summary line, exit 1).
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
+import os
 import signal
 import time
 from collections.abc import Coroutine
@@ -97,6 +106,16 @@ class AgentMesh(Protocol):
         """Release the session (idempotent)."""
 
 
+#: the signals that stop ``companion run`` (through the hold / land of ``phases.on_signal``)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+#: phases in which the companion itself controls an airborne vehicle (LAND: only while it
+#: streams the controlled descent)
+_SIGNAL_ACT_PHASES = frozenset(
+    (Phase.TAKEOFF, Phase.GOTO_START, Phase.READY, Phase.FORMATION, Phase.HOLD, Phase.LAND)
+)
+SIGNAL_ACTION_TIMEOUT_S = 6.0  # bound of the hold / land request after a signal
+
+
 def default_mavlink_url(index: int) -> str:
     """PX4 SITL convention: agent index i listens on udpin://0.0.0.0:(14540 + i)."""
     return f"udpin://0.0.0.0:{14540 + index}"
@@ -151,6 +170,9 @@ class Agent:
         self._setpoint_errors = 0
         self._publish_errors = 0
         self._disarm_errors = 0
+        self._last_publish: Any = None
+        self._summary_written = False
+        self.on_signal = str(getattr(mission.phases, "on_signal", "hold"))
 
     @property
     def phase(self) -> Phase:
@@ -235,19 +257,93 @@ class Agent:
 
     def _on_signal(self, name: str) -> None:
         if self._stop_signal is None:
-            self._stop_signal = name
-        loop = asyncio.get_running_loop()
-        for s in (signal.SIGINT, signal.SIGTERM):
+            self._stop_signal = name  # the loop sees it at its next step
+            return
+        # a second signal: exit now (the hold / land request may be stuck on a dead link)
+        self._event(LogEvent.SIGNAL, f"second signal {name}: exit at once")
+        self._write_summary(False, f"stopped by {self._stop_signal}, then {name}: exit at once "
+                                   f"in {self.phase.name}")
+        os._exit(1)
+
+    def _write_summary(self, ok: bool, reason: str) -> None:
+        if self._summary_written:
+            return
+        self._summary_written = True
+        counters = {}
+        try:
+            counters = dict(self._mesh.counters) if self._mesh is not None else {}
+        except Exception:  # noqa: BLE001
+            pass
+        link_counters: dict[str, Any] = {}
+        try:
+            link_counters = dict(self._link.counters) if self._link is not None else {}
+        except Exception:  # noqa: BLE001
+            pass
+        self.log.summary(
+            ok=ok,
+            reason=reason,
+            setpoints_sent=self.setpoints_sent,
+            nominal_rate_hz=self.rate_hz,
+            final_phase=self.phase.name,
+            steps=self.steps,
+            mesh=counters,
+            link=link_counters,
+            dropped_samples=sum(v for k, v in counters.items() if k.startswith("dropped_")),
+            publish_errors=self._publish_errors,
+            disarm_errors=self._disarm_errors,
+        )
+        self.log.close()
+
+    async def _stop_on_signal(self, name: str) -> tuple[bool, str]:
+        """After a stop signal: hold or land an airborne vehicle that the companion controls
+        (``phases.on_signal``), tell the peers (ABORTED), log it; returns the outcome."""
+        link = self._link
+        phase = self.phase
+        tel = link.telemetry() if link is not None else None
+        airborne = tel is not None and bool(tel.armed) and bool(tel.in_air)
+        st = self.state
+        if link is None or not airborne or phase not in _SIGNAL_ACT_PHASES or (
+            phase == Phase.LAND and not st.commanding
+        ):
+            why = "autopilot landing" if phase == Phase.LAND else (
+                "not airborne" if not airborne else f"autopilot in charge in {phase.name}")
+            self._event(LogEvent.SIGNAL, f"{name}: stop and exit ({why}; nothing commanded)")
+            return False, f"stopped by {name} in {phase.name}"
+        action = "land" if (self.on_signal == "land" or phase == Phase.LAND) else "hold"
+        mode = action.upper()
+        for t in list(self._tasks):  # no one-shot action may race the request
+            t.cancel()
+        detail = f"{name}: airborne in {phase.name}: {mode} commanded"
+        t_end = time.monotonic() + SIGNAL_ACTION_TIMEOUT_S
+        err = ""
+        while True:
             try:
-                loop.remove_signal_handler(s)
-            except (ValueError, RuntimeError):
-                pass
+                call = link.land() if action == "land" else link.hold()
+                await asyncio.wait_for(call, max(0.1, t_end - time.monotonic()))
+                err = ""
+                break
+            except Exception as e:  # noqa: BLE001 - LinkError, timeout, a dead link
+                err = f"{type(e).__name__}: {e}"
+                if time.monotonic() + 0.5 >= t_end:
+                    break
+                await asyncio.sleep(0.3)
+        st.offboard_ok = False
+        st.stopped_commanding = True
+        if self._last_publish is not None:
+            p = dataclasses.replace(self._last_publish, phase=Phase.ABORTED)
+            for _ in range(3):
+                self._publish_own(p)
+        if err:
+            self._event(LogEvent.SIGNAL, f"{detail} but not confirmed ({err}); exit")
+            return False, f"stopped by {name} in {phase.name}; {mode} not confirmed: {err}"
+        self._event(LogEvent.SIGNAL, f"{detail} and confirmed; exit")
+        return False, f"stopped by {name} in {phase.name}; vehicle in {mode}"
 
     # ---------------------------------------------------------------- the loop
     async def run(self) -> int:
         """Fly the mission; returns 0 if completed, 1 on a mission failure."""
         loop = asyncio.get_running_loop()
-        for s in (signal.SIGINT, signal.SIGTERM):
+        for s in STOP_SIGNALS:
             try:
                 loop.add_signal_handler(s, self._on_signal, s.name)
             except (ValueError, RuntimeError):  # not the main thread
@@ -267,26 +363,7 @@ class Agent:
             self._event(LogEvent.INTERNAL_ERROR, reason)
         finally:
             await self._shutdown()
-            counters = {}
-            try:
-                counters = dict(self._mesh.counters) if self._mesh is not None else {}
-            except Exception:  # noqa: BLE001
-                pass
-            link_counters = dict(self._link.counters) if self._link is not None else {}
-            self.log.summary(
-                ok=ok,
-                reason=reason,
-                setpoints_sent=self.setpoints_sent,
-                nominal_rate_hz=self.rate_hz,
-                final_phase=self.phase.name,
-                steps=self.steps,
-                mesh=counters,
-                link=link_counters,
-                dropped_samples=sum(v for k, v in counters.items() if k.startswith("dropped_")),
-                publish_errors=self._publish_errors,
-                disarm_errors=self._disarm_errors,
-            )
-            self.log.close()
+            self._write_summary(ok, reason)
         return 0 if ok else 1
 
     async def _shutdown(self) -> None:
@@ -320,8 +397,7 @@ class Agent:
             period_s = (start - prev_start) if prev_start is not None else period
             prev_start = start
             if self._stop_signal is not None:
-                self._event(LogEvent.SIGNAL, f"{self._stop_signal}: stop commanding and exit")
-                return False, f"stopped by {self._stop_signal} in {self.phase.name}"
+                return await self._stop_on_signal(self._stop_signal)
             try:
                 done = await self.step(start, period_s)
             except Exception as e:  # noqa: BLE001 - one bad step must not crash the process
@@ -405,6 +481,7 @@ class Agent:
         Zenoh put error) is counted in ``publish_errors`` and logged (1st, 10th, 100th...)."""
         mesh = self._mesh
         assert mesh is not None
+        self._last_publish = p
         why = ""
         try:
             if mesh.publish(mesh.next_state(p.pos_m, p.vel_mps, p.phase, p.health)) is False:

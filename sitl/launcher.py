@@ -48,13 +48,23 @@ API_PORT_BASE = 14540  # the vehicle of instance I sends to 127.0.0.1:(14540 + I
 MAX_INSTANCE = 39  # instance >= 40 would bind 14580 + I = 14540 + (I + 40)
 STARTUP_MARGIN_S = 30.0  # added to the mission's phase timeouts for the default --timeout
 FAILURE_GRACE_S = 10.0  # after one companion fails, time the others get to finish on their own
-STOP_GRACE_S = 5.0  # SIGTERM -> SIGKILL
+STOP_GRACE_S = 10.0  # SIGTERM -> SIGKILL (a companion first commands HOLD/LAND, then closes)
 VEHICLE_READY_TIMEOUT_S = 30.0  # emulators print "... ready" once bound
 COMPANION_STAGGER_S = 0.25  # delay between companion starts
 ONE_PROCESS_FROM_N = 8  # auto vehicle mode: one `sim-bridge swarm` process from this many agents
 SWARM_TICK_HZ = 100.0  # auto emulator tick in that mode (the 50 Hz streams still fit: 2 ticks)
 SWARM_NICE = -10  # best-effort scheduling boost of the swarm process (needs CAP_SYS_NICE)
 REPO_ROOT = Path(__file__).resolve().parent.parent
+#: the failsafe parameters a deployment sets so that a vehicle whose companion freezes or dies
+#: lands by itself (docs/architecture.md, "Faults"): PX4 COM_OBL_RC_ACT = 4 (Land on offboard
+#: loss, after COM_OF_LOSS_T = 1 s; the default 0 falls back to NAV_RCL_ACT without RC: Return,
+#: a climb to RTL_RETURN_ALT through the other vehicles); ArduCopter FS_GCS_ENABLE = 5 (Land
+#: after FS_GCS_TIMEOUT = 5 s without the HEARTBEAT of SYSID_MYGCS = 1, MAVSDK's companion
+#: system id; GUID_TIMEOUT alone only stops the vehicle, hovering in GUIDED)
+DEPLOYMENT_FAILSAFE_PARAMS: dict[str, tuple[str, ...]] = {
+    "px4": ("COM_OF_LOSS_T=1.0", "COM_OBL_RC_ACT=4"),
+    "ardupilot": ("FS_GCS_ENABLE=5", "FS_GCS_TIMEOUT=5", "SYSID_MYGCS=1"),
+}
 
 
 class Interrupted(Exception):
@@ -299,6 +309,12 @@ class Launcher:
     def _estimate_args(self) -> list[str]:
         return ["--estimate", self.estimate, "--seed", str(self.seed)]
 
+    def _failsafe_args(self) -> list[str]:
+        out: list[str] = []
+        for item in DEPLOYMENT_FAILSAFE_PARAMS.get(self.autopilot, ()):
+            out += ["--param", item]
+        return out
+
     def truth_path(self, agent: int) -> Path:
         """The ground-truth log of agent ``agent``'s vehicle in the run directory."""
         return self.out_dir / rpt.truth_log_name(agent)
@@ -313,7 +329,7 @@ class Launcher:
                 "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
                 "--timing", self.timing,
                 "--homes", ";".join(f"{la:.9f},{lo:.9f},{al:.3f}" for la, lo, al in homes),
-                *self._estimate_args(),
+                *self._estimate_args(), *self._failsafe_args(),
                 "--truth-log", ";".join(str(self.truth_path(a)) for a in self.ids),
             ]  # fmt: skip
             if self.opts.vehicle_tick_hz is not None:
@@ -326,7 +342,8 @@ class Launcher:
                 *py, "vehicle", "--instance", str(b + i),
                 "--home", f"{lat:.9f},{lon:.9f},{alt:.3f}",
                 "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
-                *self._estimate_args(), "--truth-log", str(self.truth_path(agent)),
+                *self._estimate_args(), *self._failsafe_args(),
+                "--truth-log", str(self.truth_path(agent)),
                 "--timing", self.timing,
             ]  # fmt: skip
             if self.opts.vehicle_tick_hz is not None:
@@ -425,9 +442,15 @@ class Launcher:
         self, deadline_s: float, progress: Progress, on_tick: Callable[[], None]
     ) -> str | None:
         """Wait for the companions to finish. Returns the launcher's failure reason, or None
-        when every companion exited on its own (the report decides about success)."""
+        when every companion exited on its own (the report decides about success).
+
+        A vehicle process that dies does not stop the others: its companion loses its link
+        and the surviving companions lose a neighbour, and each flies its own failsafe (hold,
+        then land and disarm); the launcher waits for all of them (bounded by ``deadline_s``)
+        and returns a reason naming the dead vehicle. One ``swarm`` process dying leaves no
+        vehicle to land: it returns at once."""
         t_fail: float | None = None
-        reason: str | None = None
+        reason: str | None = None  # a vehicle died: the failure, whatever the companions do
         comps = [c for c in self.children if c.role == "companion"]
         vehicles = [c for c in self.children if c.role != "companion"]
         while True:
@@ -435,20 +458,23 @@ class Launcher:
             on_tick()
             for c in vehicles:
                 if c.poll() is not None and reason is None:
+                    who = "vehicles" if c.agent is None else f"agent {c.agent}"
                     reason = (
-                        f"{c.role} of agent {c.agent} exited {c.exit_code} during the flight: "
+                        f"{c.role} of {who} exited {c.exit_code} during the flight: "
                         f"{self.stderr_tail(c) or 'no output'}"
                     )
-                    return reason
+                    self.write_pids()
+                    if c.role == "swarm":
+                        return reason
             for c in comps:
                 if c.poll() not in (None, 0) and t_fail is None:
                     t_fail = time.monotonic()
                     self.write_pids()
             if all(c.poll() is not None for c in comps):
                 self.write_pids()
-                return None
+                return reason
             now = time.monotonic()
-            if t_fail is not None and now - t_fail > FAILURE_GRACE_S:
+            if reason is None and t_fail is not None and now - t_fail > FAILURE_GRACE_S:
                 # companions still landing (the formation descent lands one after the other)
                 # may finish: their vehicles are in the air; the deadline still bounds it
                 landing = any(
@@ -459,10 +485,11 @@ class Launcher:
                     return None  # the report names the first failed companion
             if now > deadline_s:
                 phases = ", ".join(f"{i}:{v.phase}" for i, v in progress.views.items())
-                return (
+                late = (
                     f"timeout after {self.opts.timeout_s:.0f} s (--timeout) with companions still "
                     f"running; phases {phases}"
                 )
+                return late if reason is None else f"{reason}; then {late}"
             time.sleep(0.2)
 
     def exit_codes(self) -> dict[int, int | None]:

@@ -2,8 +2,10 @@
 
 Exit status: 0 only when the agent's mission completed (formation converged and held, landed
 and disarmed); 1 on a mission failure (timeout, failsafe, operator land/abort, a signal);
-2 on bad input (mission file, options). SIGINT/SIGTERM: stop commanding, close Zenoh and
-MAVLink, write the summary line of the flight log, exit 1.
+2 on bad input (mission file, options). SIGTERM/SIGHUP/SIGINT: an airborne vehicle under the
+companion's control is put in the autopilot's Hold or LAND (``[phases] on_signal``), the peers
+are told (ABORTED), then Zenoh and MAVLink close, the summary line is written, exit 1; a
+second signal exits at once (exit 1).
 """
 
 from __future__ import annotations
