@@ -516,10 +516,11 @@ class Launcher:
 
         def first_fault_t(c: Child) -> float:
             """Time of the agent's first abnormal phase change (FAILSAFE, ABORTED, or LAND with
-            a reason): the root cause is the agent that failed first, not the first listed."""
+            a reason) or stop signal: the root cause is the agent that failed first, not the
+            first listed."""
             for ev in logs[c.agent].events:
                 d = str(ev.get("detail", ""))
-                if ev.get("event") == "phase" and (
+                if ev.get("event") == "signal" or ev.get("event") == "phase" and (
                     "-> FAILSAFE" in d or "-> ABORTED" in d or "-> LAND:" in d
                 ):
                     return float(ev.get("t", float("inf")))
