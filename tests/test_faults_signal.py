@@ -25,6 +25,7 @@ from companion.vehicle.link import LinkError
 from tests.conftest import REPO_ROOT, cli_command, cli_env
 from tests.test_agent_step import PAPER, Rig, mission  # noqa: F401 - the shared fixture
 
+
 @pytest.fixture
 def rig(mission, tmp_path):  # noqa: F811 - the fixture of test_agent_step, re-bound here
     return Rig(mission, tmp_path)
