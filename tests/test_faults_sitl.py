@@ -215,14 +215,17 @@ def test_dead_vehicle_leaves_the_others_landing_and_fly_names_it(tmp_path, fligh
     f.assert_nothing_left()
 
 
-def test_frozen_companion_its_vehicle_lands_by_itself(tmp_path, flight):
-    f = flight(write_mission(tmp_path))
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_frozen_companion_its_vehicle_lands_by_itself(tmp_path, flight, autopilot):
+    f = flight(write_mission(tmp_path, autopilot=autopilot))
     f.wait_phase(2, "FORMATION")
     time.sleep(1.0)
     pid = f.pid("companion", 2)
     os.kill(pid, signal.SIGSTOP)
     try:
-        # its vehicle: offboard lost after COM_OF_LOSS_T -> LAND (COM_OBL_RC_ACT = 4 from fly)
+        # its vehicle: PX4 offboard lost after COM_OF_LOSS_T -> LAND (COM_OBL_RC_ACT = 4 from
+        # fly); ArduCopter: GUID_TIMEOUT stops it, FS_GCS_TIMEOUT without the companion's
+        # HEARTBEAT -> LAND (FS_GCS_ENABLE = 5, SYSID_MYGCS = 1 from fly)
         deadline = time.monotonic() + 90.0
         while time.monotonic() < deadline and not (
             f.landed_disarmed(2) and all(f.flight_log(i)[-1:] and
