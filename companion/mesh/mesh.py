@@ -2,7 +2,8 @@
 
 Key space (``<p>`` = transport prefix, ``<m>`` = mission name):
 ``<p>/<m>/agent/<id>/state`` (72-byte state message), ``<p>/<m>/alive/<id>`` (liveliness token),
-``<p>/<m>/cmd`` (24-byte command message).
+``<p>/<m>/cmd`` (32-byte version-2 command message: nonce and send time, see
+:class:`~companion.mesh.messages.CommandGate`).
 
 Session topology (see :func:`mesh_config_for`): zenoh >= 1.9 peers do not relay, so in peer mode
 each agent connects directly to every agent it watches (agent index i listens on
