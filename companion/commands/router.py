@@ -31,34 +31,52 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "router",
         help="run a Zenoh router (ground station) for agents in client mode",
         description=(
-            "Run a Zenoh router: agents with [transport] mode = \"client\" connect to it, and "
+            'Run a Zenoh router: agents with [transport] mode = "client" connect to it, and '
             "routers connected to each other route between their clients. Prints its id and "
             "endpoints; stops cleanly on Ctrl-C or SIGTERM."
         ),
     )
     p.add_argument(
-        "-l", "--listen", action="append", default=None, metavar="ENDPOINT",
+        "-l",
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
         help=f"endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; default {DEFAULT_LISTEN} "
         "or the config file's)",
     )
     p.add_argument(
-        "-e", "--connect", action="append", default=None, metavar="ENDPOINT",
+        "-e",
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
         help="endpoint of another router to connect to, e.g. tcp/192.168.1.11:7447 (repeatable)",
     )
     p.add_argument(
-        "-c", "--config", default=None, metavar="FILE",
+        "-c",
+        "--config",
+        default=None,
+        metavar="FILE",
         help="Zenoh config file (JSON5, as zenohd -c); command-line options override it",
     )
     p.add_argument(
-        "--multicast-scouting", action=argparse.BooleanOptionalAction, default=None,
+        "--multicast-scouting",
+        action=argparse.BooleanOptionalAction,
+        default=None,
         help="multicast scouting (default: off, or what the config file says)",
     )
     p.add_argument(
-        "--multicast-interface", default="", metavar="IF",
+        "--multicast-interface",
+        default="",
+        metavar="IF",
         help="scout on this interface (e.g. wlan0); implies --multicast-scouting",
     )
     p.add_argument(
-        "--duration", type=float, default=0.0, metavar="S",
+        "--duration",
+        type=float,
+        default=0.0,
+        metavar="S",
         help="stop after S seconds (default 0: run until Ctrl-C / SIGTERM)",
     )
     p.set_defaults(func=handle)
@@ -176,4 +194,3 @@ def handle(args: argparse.Namespace) -> int:
         session.close()
     print("companion router: stopped", flush=True)
     return 0
-
