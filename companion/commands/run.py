@@ -63,12 +63,14 @@ def handle(args: argparse.Namespace) -> int:
     mission.agent_index(args.agent)  # UserError for an unknown id
     mission.formation_spec()  # UserError for a bad formation
     if args.mavlink is not None:
-        from companion.vehicle.link import parse_udp_url
+        from companion.vehicle.link import parse_mavlink_url
 
         try:
-            parse_udp_url(args.mavlink)
+            parse_mavlink_url(args.mavlink)
         except ValueError as exc:
-            raise UserError(f"--mavlink: {exc}; e.g. udpin://0.0.0.0:14540") from None
+            raise UserError(
+                f"--mavlink: {exc}; e.g. udpin://0.0.0.0:14540 or serial:///dev/ttyAMA0:921600"
+            ) from None
     from flightmodel.response import AUTOPILOTS, RESPONSES
 
     if args.response is not None and args.response not in RESPONSES:

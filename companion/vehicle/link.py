@@ -34,6 +34,7 @@ __all__ = [
     "Telemetry",
     "VehicleLink",
     "open_link",
+    "parse_mavlink_url",
     "parse_udp_url",
 ]
 
@@ -155,18 +156,46 @@ def parse_udp_url(url: str) -> tuple[str, str, int]:
     return scheme, host, p
 
 
+def parse_mavlink_url(url: str) -> tuple[str, str, int]:
+    """Split a companion MAVLink URL into (scheme, host or device path, port or baud).
+
+    ``udpin://HOST:PORT`` / ``udpout://HOST:PORT`` (see :func:`parse_udp_url`) or
+    ``serial:///dev/DEVICE:BAUD`` (MAVSDK's form: a companion computer wired to the autopilot's
+    TELEM port, e.g. ``serial:///dev/ttyAMA0:921600``). Raises ValueError with the accepted
+    forms otherwise."""
+    if url.startswith("serial:"):
+        rest = url[len("serial://"):] if url.startswith("serial://") else ""
+        path, _, baud = rest.rpartition(":")
+        if not path.startswith("/") or len(path) < 2 or not baud.isdigit():
+            raise ValueError(
+                f"MAVLink URL {url!r}: expected serial:///dev/DEVICE:BAUD, "
+                "e.g. serial:///dev/ttyAMA0:921600"
+            )
+        if not 50 <= int(baud) <= 4_000_000:
+            raise ValueError(f"MAVLink URL {url!r}: baud rate {baud} out of range 50..4000000")
+        return "serial", path, int(baud)
+    try:
+        return parse_udp_url(url)
+    except ValueError:
+        raise ValueError(
+            f"MAVLink URL {url!r}: expected udpin://HOST:PORT, udpout://HOST:PORT or "
+            "serial:///dev/DEVICE:BAUD"
+        ) from None
+
+
 def open_link(url: str, origin: Any, autopilot: str = "auto", **options: Any) -> VehicleLink:
     """Create (not yet connected) the link to the vehicle at ``url``.
 
-    ``url``: MAVSDK connection URL, ``udpin://HOST:PORT`` (listen, PX4 convention) or
-    ``udpout://HOST:PORT``. ``origin``: the mission origin (see ``frames.as_origin``).
+    ``url``: MAVSDK connection URL, ``udpin://HOST:PORT`` (listen, PX4 convention),
+    ``udpout://HOST:PORT`` or ``serial:///dev/DEVICE:BAUD``. ``origin``: the mission origin
+    (see ``frames.as_origin``).
     ``autopilot``: ``"auto"`` (from the HEARTBEAT autopilot field at connect), ``"px4"`` or
     ``"ardupilot"``; with an explicit value, connect fails if the vehicle says otherwise.
     ``options`` go to the implementation (e.g. ``link_timeout_s``, ``stale_setpoint_s``).
     """
     if autopilot not in ("auto", "px4", "ardupilot"):
         raise ValueError(f"autopilot {autopilot!r}: expected 'auto', 'px4' or 'ardupilot'")
-    parse_udp_url(url)
+    parse_mavlink_url(url)
     from companion.vehicle.mavsdk_link import MavsdkLink
 
     return MavsdkLink(url, origin, autopilot=autopilot, **options)

@@ -52,7 +52,13 @@ from companion.vehicle.frames import (
     ned_to_enu,
     yaw_ned_to_enu,
 )
-from companion.vehicle.link import LinkError, LinkLost, OffboardLost, Telemetry, parse_udp_url
+from companion.vehicle.link import (
+    LinkError,
+    LinkLost,
+    OffboardLost,
+    Telemetry,
+    parse_mavlink_url,
+)
 from companion.vehicle.sanitise import OffsetEstimator, Plausibility, TelemetrySanitiser
 
 __all__ = ["MavsdkLink", "route_mavsdk_logs"]
@@ -101,7 +107,8 @@ _BLIND_FACTOR = 2.0  # no valid position for this many link timeouts = lost, hea
 class MavsdkLink:
     """One vehicle over MAVSDK. See :class:`companion.vehicle.link.VehicleLink` for the API.
 
-    ``url``: ``udpin://HOST:PORT`` (or ``udpout://``); ``origin``: mission origin;
+    ``url``: ``udpin://HOST:PORT`` (or ``udpout://``, ``serial:///dev/X:BAUD``);
+    ``origin``: mission origin;
     ``autopilot``: ``"auto" | "px4" | "ardupilot"``; ``link_timeout_s``: telemetry silence that
     counts as a lost link once offboard control has been started; ``preflight_link_timeout_s``:
     the same before the first successful ``start_offboard()`` (the autopilot, not the companion,
@@ -125,7 +132,7 @@ class MavsdkLink:
         command_timeout_s: float = 6.0,
         plausibility: Plausibility | None = None,
     ) -> None:
-        parse_udp_url(url)
+        parse_mavlink_url(url)
         self.url = url
         self.origin: Origin = as_origin(origin)
         self._requested_autopilot = autopilot
