@@ -319,3 +319,16 @@ def test_serial_link_flown_through_a_pty_pair(spawn, tmp_path: Path) -> None:
         assert "serial" in vehicle_out, vehicle_out[-500:]
     finally:
         relay.close()
+
+
+def test_companion_mavlink_url_forms() -> None:
+    """The URLs of docs/deploy.md parse; malformed serial URLs name the accepted form."""
+    from companion.vehicle.link import parse_mavlink_url
+
+    assert parse_mavlink_url("serial:///dev/ttyAMA0:921600") == ("serial", "/dev/ttyAMA0", 921600)
+    assert parse_mavlink_url("serial:///dev/ttyUSB0:57600") == ("serial", "/dev/ttyUSB0", 57600)
+    assert parse_mavlink_url("udpin://127.0.0.1:14540") == ("udpin", "127.0.0.1", 14540)
+    for bad in ("serial:/dev/x", "serial:///dev/ttyAMA0", "serial://ttyAMA0:921600",
+                "serial:///dev/ttyAMA0:fast", "serial:///dev/ttyAMA0:10", "tcp://1.2.3.4:5760"):
+        with pytest.raises(ValueError, match="serial:///dev/"):
+            parse_mavlink_url(bad)

@@ -46,14 +46,16 @@ start = [3.0, 0.0, 5.0]
 """
 
 
-def _client_mesh(tmp_path: Path, agent: int, router_port: int) -> Mesh:
-    """Agent ``agent``'s mesh, a client of the router at ``router_port`` (mission file path)."""
+def _client_mesh(tmp_path: Path, agent: int, *router_ports: int) -> Mesh:
+    """Agent ``agent``'s mesh, a client of the routers at ``router_ports`` (in that order),
+    built from a mission file as ``companion run`` builds it."""
     p = tmp_path / f"mission_{agent}.toml"
-    p.write_text(MISSION.format(endpoint=f"tcp/127.0.0.1:{router_port}"))
+    endpoints = [f"tcp/127.0.0.1:{port}" for port in router_ports]
+    p.write_text(MISSION.format(endpoint='", "'.join(endpoints)))
     mission = load_mission(p)
     cfg = mesh_config_for(mission, agent)
     assert cfg.mode == "client" and cfg.listen == []
-    assert cfg.connect == [f"tcp/127.0.0.1:{router_port}"]
+    assert cfg.connect == endpoints
     return Mesh(cfg, watch_ids=[1, 2])
 
 
@@ -175,6 +177,30 @@ def test_clients_of_two_connected_routers_exchange_state_and_detect_a_router_kil
         time.sleep(1.2)
         assert not m1.table()[2].usable
         assert not m2.table()[1].usable
+    finally:
+        m1.close()
+        m2.close()
+
+
+@pytest.mark.slow
+def test_client_fails_over_to_the_next_router_of_its_list(spawn, tmp_path: Path) -> None:
+    """Agent 1 lists routers A then B, agent 2 only B; A and B are connected. Router A is
+    killed: agent 1 connects to B by itself, and the two agents hear each other again."""
+    ra, _ = _start_router(spawn, "-l", "tcp/127.0.0.1:19256")
+    rb, rb_lines = _start_router(spawn, "-l", "tcp/127.0.0.1:19257", "-e", "tcp/127.0.0.1:19256")
+    rb_zid = rb_lines[0].rsplit(" ", 1)[-1]
+    m1 = _client_mesh(tmp_path, 1, 19256, 19257)
+    m2 = _client_mesh(tmp_path, 2, 19257)
+    try:
+        assert m1.wait_for_peers([2], 15.0) == {2}
+        assert _publish_until({1: m1, 2: m2}, 10.0)
+        ra.kill()
+        ra.wait(timeout=10)
+        time.sleep(1.5)  # past lost_after_ms: what the agents see now comes through router B
+        assert m1.wait_for_peers([2], 15.0) == {2}, "agent 1 did not fail over to router B"
+        assert _publish_until({1: m1, 2: m2}, 10.0), "no states after the fail-over"
+        assert [str(z) for z in m1._session.info.routers_zid()] == [rb_zid]
+        assert rb.poll() is None
     finally:
         m1.close()
         m2.close()
