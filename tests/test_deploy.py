@@ -218,8 +218,8 @@ spawn = [0.0, 0.0, 0.0]
 
 [[agents]]
 id = 2
-start = [3.2, 0.0, 4.0]
-spawn = [3.0, 0.0, 0.0]
+start = [4.0, 0.0, 4.0]
+spawn = [4.0, 0.0, 0.0]
 
 [formation]
 shape = {{ "1" = [0.0, 0.0, 0.0], "2" = [3.0, 0.0, 0.0] }}
@@ -315,6 +315,11 @@ def test_serial_link_flown_through_a_pty_pair(spawn, tmp_path: Path) -> None:
         seen = {str(r.get("phase")).upper() for r in rows if r.get("type") == "state"}
         seen |= {str(r.get("phase")).upper() for r in rows if r.get("type") == "summary"}
         assert {"FORMATION", "HOLD"} <= seen, sorted(seen)
+        # the formation phase really moved agent 1 (1 m of distance error at the start)
+        formation = [r for r in rows if r.get("type") == "state" and r.get("phase") == "FORMATION"]
+        assert len(formation) > 25, len(formation)  # > 0.5 s at 50 Hz
+        (summary,) = [r for r in rows if r.get("type") == "summary"]
+        assert summary["ok"] is True and summary["setpoints_sent"] > 100, summary
         vehicle_out = (logs / "vehicle_1.out").read_text()
         assert "serial" in vehicle_out, vehicle_out[-500:]
     finally:
