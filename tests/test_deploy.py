@@ -19,6 +19,7 @@ import re
 import select
 import shutil
 import subprocess
+import sys
 import threading
 import time
 import tty
@@ -85,17 +86,22 @@ def test_unit_template_settings() -> None:
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not here")
 def test_unit_template_passes_systemd_analyze_verify(tmp_path: Path) -> None:
-    """``systemd-analyze verify`` on the template and an instance, with the install prefix
-    /opt/volume-formation moved to a temporary folder that has the companion executable
-    (verify checks that ExecStart exists), as an install to /opt would have it. No warning."""
+    """``systemd-analyze verify`` on the template, an instance and the router unit, with the
+    install prefix /opt/volume-formation moved to a temporary folder that has the companion
+    executable (verify checks that ExecStart exists), as an install to /opt would have it.
+    No warning."""
     prefix = tmp_path / "opt" / "volume-formation"
     (prefix / ".venv" / "bin").mkdir(parents=True)
-    exe = shutil.which("companion") or str(Path(os.sys.executable))
+    exe = shutil.which("companion") or sys.executable
     (prefix / ".venv" / "bin" / "companion").symlink_to(exe)
     text = UNIT.read_text().replace("/opt/volume-formation", str(prefix))
     unit = tmp_path / "companion@.service"
     unit.write_text(text)
-    for name in ("companion@.service", "companion@3.service"):
+    router = (DEPLOY / "companion-router.service").read_text()
+    (tmp_path / "companion-router.service").write_text(
+        router.replace("/opt/volume-formation", str(prefix))
+    )
+    for name in ("companion@.service", "companion@3.service", "companion-router.service"):
         r = subprocess.run(
             ["systemd-analyze", "verify", f"./{name}"],
             cwd=tmp_path, capture_output=True, text=True, timeout=60,
