@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 
 from companion.mesh.messages import (
     COMMAND_SIZE,
+    MAX_POSITION_M,
+    MAX_SPEED_MPS,
     STATE_FORMAT,
     STATE_SIZE,
     STATE_VERSION,
@@ -74,12 +76,13 @@ def test_state_round_trip_keeps_every_field():
     agent_id=st.integers(1, 2**32 - 1),
     seq=st.integers(0, 2**64 - 1),
     t_ns=st.integers(-(2**63), 2**63 - 1),
-    xs=st.lists(st.floats(allow_nan=False, allow_infinity=False), min_size=6, max_size=6),
+    pos=st.lists(st.floats(-MAX_POSITION_M, MAX_POSITION_M), min_size=3, max_size=3),
+    vel=st.lists(st.floats(-MAX_SPEED_MPS, MAX_SPEED_MPS), min_size=3, max_size=3),
     phase=st.sampled_from(list(Phase)),
     health=st.integers(0, sum(int(h) for h in Health)),
 )
-def test_state_round_trip_property(agent_id, seq, t_ns, xs, phase, health):
-    s = AgentState(agent_id, seq, t_ns, xs[:3], xs[3:], phase, Health(health))
+def test_state_round_trip_property(agent_id, seq, t_ns, pos, vel, phase, health):
+    s = AgentState(agent_id, seq, t_ns, pos, vel, phase, Health(health))
     assert decode_state(encode_state(s), agent_id) == s
 
 
@@ -97,9 +100,11 @@ def test_state_round_trip_property(agent_id, seq, t_ns, xs, phase, health):
         (_raw(pos=(0, -math.inf, 0)), DecodeReason.NONFINITE),
         (_raw(phase=200), DecodeReason.FIELD),
         (_raw(health=0x8000), DecodeReason.FIELD),
+        (_raw(pos=(1e308, 0, 0)), DecodeReason.FIELD),  # finite, but r_ij^2 would overflow
+        (_raw(vel=(0, -2e3, 0)), DecodeReason.FIELD),
     ],
     ids=["empty", "short", "long", "version2", "version0", "miskeyed", "nan_pos", "inf_vel",
-         "neginf_pos", "bad_phase", "bad_health"],
+         "neginf_pos", "bad_phase", "bad_health", "far_pos", "fast_vel"],
 )
 def test_decode_state_rejects_with_reason(payload, reason):
     with pytest.raises(DecodeError) as exc:

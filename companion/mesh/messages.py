@@ -47,6 +47,13 @@ _HEALTH_MASK = 0
 for _flag in Health:
     _HEALTH_MASK |= int(_flag)
 
+#: plausibility bounds of a state (per component, mission ENU frame): beyond them a payload is
+#: dropped as a field out of range. No vehicle is 10 000 km from its mission origin or flies at
+#: 1 km/s, and squares of these stay far from float overflow in the law (a finite 1e308 would
+#: overflow r_ij^2 and silence every term of the receiving agent's law)
+MAX_POSITION_M = 1.0e7
+MAX_SPEED_MPS = 1.0e3
+
 _U32_MAX = 2**32 - 1
 _U64_MAX = 2**64 - 1
 _I64_MIN, _I64_MAX = -(2**63), 2**63 - 1
@@ -59,7 +66,8 @@ class DecodeReason:
     VERSION = "version"  # unknown version byte
     MISKEYED = "miskeyed"  # agent id in the payload differs from the id in the key
     NONFINITE = "nonfinite"  # NaN or infinity in position or velocity
-    FIELD = "field"  # a field out of its range (unknown phase, health bit, command, zero id)
+    FIELD = "field"  # a field out of its range (unknown phase, health bit, command, zero id,
+    # position or velocity beyond MAX_POSITION_M / MAX_SPEED_MPS)
 
 
 class DecodeError(ValueError):
@@ -129,6 +137,8 @@ def encode_state(s: AgentState) -> bytes:
     if not (np.all(np.isfinite(s.pos_enu_m)) and np.all(np.isfinite(s.vel_enu_mps))):
         raise ValueError("position/velocity must be finite")
     p, v = s.pos_enu_m, s.vel_enu_mps
+    if np.any(np.abs(p) > MAX_POSITION_M) or np.any(np.abs(v) > MAX_SPEED_MPS):
+        raise ValueError(f"position/velocity beyond {MAX_POSITION_M:g} m / {MAX_SPEED_MPS:g} m/s")
     return _STATE.pack(
         STATE_VERSION,
         int(s.phase),
@@ -148,7 +158,8 @@ def encode_state(s: AgentState) -> bytes:
 def decode_state(data: bytes | bytearray | memoryview, key_agent_id: int) -> AgentState:
     """Decode a state message received on the key of agent ``key_agent_id``.
 
-    Checks, in order: size, version, id matches the key, finiteness, phase and health ranges.
+    Checks, in order: size, version, id matches the key, finiteness, position and velocity
+    within :data:`MAX_POSITION_M` / :data:`MAX_SPEED_MPS`, phase and health ranges.
     Raises :class:`DecodeError` (never anything else) on the first failure.
     """
     try:
@@ -166,6 +177,10 @@ def decode_state(data: bytes | bytearray | memoryview, key_agent_id: int) -> Age
     vals = (px, py, pz, vx, vy, vz)
     if not all(math.isfinite(x) for x in vals):
         raise DecodeError(DecodeReason.NONFINITE, "position/velocity not finite")
+    if max(abs(px), abs(py), abs(pz)) > MAX_POSITION_M:
+        raise DecodeError(DecodeReason.FIELD, f"position beyond {MAX_POSITION_M:g} m")
+    if max(abs(vx), abs(vy), abs(vz)) > MAX_SPEED_MPS:
+        raise DecodeError(DecodeReason.FIELD, f"velocity beyond {MAX_SPEED_MPS:g} m/s")
     if phase not in _PHASES:
         raise DecodeError(DecodeReason.FIELD, f"unknown phase {phase}")
     if health & ~_HEALTH_MASK:
