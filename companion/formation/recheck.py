@@ -33,7 +33,6 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from .law import potential, volume_slope
 from .spec import FormationSpec, Gains
@@ -259,6 +258,8 @@ def _recheck_once(
     duration_s: float, run: int, method: str, rtol: float, atol: float, resolution_m: float,
     distance_tol: float, volume_tol: float, max_evaluations: int,
 ) -> RecheckResult:
+    from scipy.integrate import solve_ivp  # here: scipy.integrate costs ~0.4 s to import
+
     law = _ExactLaw(spec, gains)
     law.budget = int(max_evaluations)
     q0 = np.asarray(q0_m, float)
