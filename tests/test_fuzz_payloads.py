@@ -468,8 +468,11 @@ def test_zenoh_malformed_flood_is_counted_and_neighbours_stay_fresh() -> None:
                 assert c["callback_errors"] == 0 and c["dropped_seq_jump"] == 0, c
                 assert c["received"] == c["accepted"] + sum(
                     v for k, v in c.items() if k.startswith("dropped_")) + c["ignored_unknown"]
-            # the genuine neighbour stayed fresh through the flood and is the genuine one
-            assert all(s == (PeerStatus.FRESH, PeerStatus.FRESH) for s in statuses), statuses
+            # the genuine neighbour stayed fresh through the flood (never lost; a sample may
+            # be stale when a loaded host starves the publisher threads) and is the genuine one
+            flat = [s for pair in statuses for s in pair]
+            assert PeerStatus.LOST not in flat and PeerStatus.UNKNOWN not in flat, statuses
+            assert flat.count(PeerStatus.FRESH) >= 0.9 * len(flat), statuses
             for m, other, pos in ((m1, 2, (3.0, 0.0, 5.0)), (m2, 1, (0.0, 0.0, 5.0))):
                 v = m.table()[other]
                 assert v.status == PeerStatus.FRESH

@@ -24,7 +24,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from companion.formation.law import _view_table, pair_force_jacobians, view_control_parts
+from companion.formation.law import pair_force_jacobians, view_control_parts
 from companion.formation.spec import FormationSpec, Gains
 
 #: the factors tried by :func:`schedule`, largest first
@@ -108,9 +108,7 @@ def _jacobian(spec: FormationSpec, gains: Gains, h: float, wrt: str) -> np.ndarr
     tgt = np.asarray(spec.target_enu_m, dtype=float)
     n = spec.n
     # coordinates per batch: the law's pair arrays stay below ~JACOBIAN_BATCH_ELEMENTS floats
-    # (the pairs the law really evaluates: a volume-only spec has no pair terms at all)
-    vt = _view_table(spec, None)
-    pairs = max(1, len(vt.ea) + (len(vt.na) if gains.k_r != 0.0 else 0) + len(vt.tup))
+    pairs = max(1, n * (n - 1) + 4 * len(spec.volumes))
     per = max(1, min(3 * n, JACOBIAN_BATCH_ELEMENTS // (2 * 3 * pairs)))
     J = np.empty((3 * n, 3 * n))
     for k0 in range(0, 3 * n, per):
