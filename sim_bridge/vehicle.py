@@ -23,6 +23,7 @@ the time lost in :attr:`LoopStats.skipped_s`.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import selectors
 import time
@@ -36,10 +37,12 @@ from flightmodel.estimate import EstimateBatch, derive_seed, estimate_params
 from sim_bridge.airframe import Airframe
 from sim_bridge.autopilot import Autopilot, VehicleState
 from sim_bridge.endpoint import GCS_TARGET_DEFAULT, Endpoint, Kinematics, default_links
+from sim_bridge.faults import FaultSpec, FaultyTransport
 from sim_bridge.params import ParamTable
 from sim_bridge.transport import (
     SerialTransport,
     Transport,
+    UdpTransport,
     open_udp,
     parse_serial_url,
     serial_link,
@@ -82,6 +85,7 @@ class EmulatedVehicle:
         timing: str = "fast",
         serial: str | None = None,
         udp: bool = True,
+        faults: FaultSpec | None = None,
     ) -> None:
         """Create and bind the vehicle (raises OSError when a port is taken, the serial device
         or the truth log cannot be opened, ValueError on bad arguments). ``response``: a name of
@@ -125,6 +129,12 @@ class EmulatedVehicle:
             if udp:
                 self.transports.extend(open_udp(self.endpoint, instance, api_bind_port,
                                                 gcs_bind_port))
+                if faults is not None and faults.any:
+                    self.transports = [
+                        FaultyTransport(t, self.endpoint, faults, lambda: self.now_s,
+                                        seed=int(derive_seed(seed, instance)))
+                        if isinstance(t, UdpTransport) and t.link.name == "api" else t
+                        for t in self.transports]
             if serial_dev is not None:
                 self.transports.append(SerialTransport(self.endpoint.link("serial"),
                                                        *serial_dev))
@@ -204,7 +214,8 @@ class EmulatedVehicle:
         self.endpoint.service(now_s, self.kinematics)
         self.flush()
         if self.truth is not None and self.truth.due(now_s):
-            self.truth.write(now_s, *self.true_enu(), *self.estimate_enu())
+            self.truth.write(now_s, *self.true_enu(), *self.estimate_enu(),
+                             armed=self.autopilot.armed)
 
     def receive(self, transport: Transport, now_s: float) -> None:
         """Handle what is waiting on ``transport`` and send the replies at once."""
@@ -217,10 +228,13 @@ class EmulatedVehicle:
             t.flush()
 
     def close(self) -> None:
-        """Close the transports and the truth log."""
+        """Close the transports and the truth log (after a last line: the final state)."""
         for t in self.transports:
             t.close()
         if self.truth is not None:
+            with contextlib.suppress(OSError, ValueError):
+                self.truth.write(self.now_s, *self.true_enu(), *self.estimate_enu(),
+                                 armed=self.autopilot.armed)
             self.truth.close()
 
 

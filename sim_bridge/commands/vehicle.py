@@ -50,6 +50,20 @@ def add_vehicle_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--estimate", default="auto", metavar="auto|none|px4_ekf2|ardupilot_ekf3",
                    help="state-estimate error model (default auto: none with the ideal "
                    "response, the flavour's EKF with any other)")
+    p.add_argument("--link-loss", default=None, metavar="P",
+                   help="injected fault: drop each datagram of the API (companion) link with "
+                   "probability P (0..1), both directions, from --link-fault-at on")
+    p.add_argument("--link-delay-ms", default=None, metavar="D",
+                   help="injected fault: delay each datagram of the API link by D ms (0..5000), "
+                   "both directions, from --link-fault-at on")
+    p.add_argument("--link-fault-at", default=None, metavar="S|usr1",
+                   help="when the link fault starts: S seconds after start (default 0) or usr1 "
+                   "(when the process gets SIGUSR1)")
+    p.add_argument("--telemetry-fault", default=None, metavar="nan|zero@S|usr1[+DUR]",
+                   help="injected fault: corrupt the position telemetry of the API link for DUR "
+                   "s (default 1) from S s after start or from SIGUSR1: nan = NaN "
+                   "LOCAL_POSITION_NED, zero = zero LOCAL_POSITION_NED and GLOBAL_POSITION_INT "
+                   "at lat = lon = 0; e.g. nan@usr1, zero@20+2")
     p.add_argument("--seed", default="0", metavar="N",
                    help="seed of the estimate errors and of the response's realisation bias "
                    "(default 0; each vehicle's are derived from it and its instance)")
@@ -99,7 +113,17 @@ def vehicle_options(args: argparse.Namespace) -> dict:
         raise UserError(f"--estimate: {args.estimate!r} unknown; use one of "
                         f"{', '.join(ESTIMATES)}")
     seed = _int(args.seed, "--seed", 0, 999999, "give an integer 0..999999")
-    return {"autopilot": args.autopilot, "home": home, "response": args.response,
+    from sim_bridge.faults import install_sigusr1, parse_fault_options
+
+    try:
+        faults = parse_fault_options(args.link_loss, args.link_delay_ms, args.link_fault_at,
+                                     args.telemetry_fault)
+    except ValueError as exc:
+        raise UserError(f"{exc}; see --help") from None
+    if faults.uses_signal:
+        install_sigusr1()
+    return {"faults": faults if faults.any else None, "autopilot": args.autopilot,
+            "home": home, "response": args.response,
             "gcs_port": gcs, "tick_hz": tick, "response_bias": bias,
             "estimate": args.estimate, "seed": seed,
             "timing": args.timing}
@@ -180,7 +204,8 @@ def open_vehicles(instances: list[int], opts: dict, homes: list | None = None,
                                             response_bias_enu=opts.get("response_bias"),
                                             estimate=opts["estimate"],
                                             seed=opts["seed"], truth_log=truth,
-                                            timing=opts.get("timing", "fast"), serial=serial))
+                                            timing=opts.get("timing", "fast"), serial=serial,
+                                            faults=opts.get("faults")))
             except OSError as exc:
                 if serial is not None and exc.filename == opts["serial_path"]:
                     raise UserError(f"--serial: {exc.filename}: cannot open ({exc.strerror}); "
