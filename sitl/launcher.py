@@ -84,6 +84,7 @@ class FlyOptions:
     vehicle_tick_hz: float | None = None  # None: emulator default (250), 100 in auto swarm mode
     plots: bool = True
     python: str = sys.executable
+    vehicle_args: dict[int, list[str]] = field(default_factory=dict)  # agent id -> extra args
 
 
 @dataclass
@@ -331,6 +332,7 @@ class Launcher:
             ]  # fmt: skip
             if self.opts.vehicle_tick_hz is not None:
                 cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
+            cmd += self.opts.vehicle_args.get(agent, [])
             self._start("vehicle", agent, cmd, f"vehicle_{agent}.log", f"vehicle_{agent}.log")
 
     def start_companions(self) -> None:
@@ -533,6 +535,13 @@ def check_options(mission: Any, opts: FlyOptions) -> None:
         raise UserError(f"--timeout {opts.timeout_s}: must be > 0 s")
     if opts.seed is not None and not 0 <= opts.seed <= 999999:
         raise UserError(f"--seed {opts.seed}: use an integer 0..999999")
+    unknown = sorted(set(opts.vehicle_args) - {int(a.id) for a in mission.agents})
+    if unknown:
+        raise UserError(f"--vehicle-args: agent {unknown[0]} is not in the mission; use one of "
+                        f"{[int(a.id) for a in mission.agents]}")
+    if opts.vehicle_args and opts.vehicles_in_one_process:
+        raise UserError("--vehicle-args: needs one emulator process per vehicle; add "
+                        "--vehicle-per-process")
     if opts.zenoh_base_port is not None and not 1024 <= opts.zenoh_base_port <= 65535 - n:
         raise UserError(
             f"--zenoh-base-port {opts.zenoh_base_port}: use a port in 1024..{65535 - n}"

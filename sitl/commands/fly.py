@@ -82,9 +82,34 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="emulator tick rate, 50..2000 (default: 250, or 100 in the automatic one-process "
         "mode)",
     )  # fmt: skip
+    p.add_argument(
+        "--vehicle-args", action="append", default=[], metavar="ID=ARGS",
+        help="extra `sim-bridge vehicle` options for agent ID's emulator (shell-quoted, "
+        "repeatable), e.g. --vehicle-args '2=--link-loss 0.2 --link-fault-at usr1'; needs one "
+        "emulator process per vehicle",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no live progress table")
     p.add_argument("--no-plots", action="store_true", help="write report.json only")
     p.set_defaults(func=run)
+
+
+def parse_vehicle_args(items: list[str]) -> dict[int, list[str]]:
+    """``--vehicle-args ID=ARGS`` items -> {agent id: [arg, ...]} (UserError on bad input)."""
+    import shlex
+
+    out: dict[int, list[str]] = {}
+    for item in items:
+        head, sep, rest = item.partition("=")
+        try:
+            agent = int(head)
+            words = shlex.split(rest)
+        except ValueError:
+            agent, words = -1, []
+        if not sep or agent < 1 or not words:
+            raise UserError(f"--vehicle-args: {item!r} is not ID=ARGS; e.g. --vehicle-args "
+                            "'2=--link-loss 0.2'")
+        out.setdefault(agent, []).extend(words)
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -99,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
                         f"{', '.join(RESPONSES)}")
     if not args.mission.is_file():
         raise UserError(f"{args.mission}: file not found; give a mission .toml file")
+    vehicle_args = parse_vehicle_args(args.vehicle_args)
     opts = FlyOptions(
         mission_path=args.mission,
         out_dir=args.out,
@@ -114,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
         vehicles_in_one_process=args.vehicles_in_one_process,
         vehicle_tick_hz=args.vehicle_tick_hz,
         plots=not args.no_plots,
+        vehicle_args=vehicle_args,
     )
     result = fly(opts, echo=lambda s: print(s, flush=True))
     for line in summary_lines(result.report, result.out_dir, result.plots):
