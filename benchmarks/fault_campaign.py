@@ -659,6 +659,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timing", default="fast", choices=("fast", "auto", "real"))
     ap.add_argument("--only", default=None, help="comma-separated run indices to fly")
     ap.add_argument("--plan", action="store_true", help="print the plan and exit")
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the runs of --out that already have a result of the same plan "
+                    "(continue an interrupted campaign)")
+    ap.add_argument("--time-budget", type=float, default=None, metavar="S",
+                    help="start no new run after S seconds (the runs not flown are listed)")
     ap.add_argument("--one", type=Path, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     bases = [int(x) for x in a.instance_bases.split(",")]
@@ -702,13 +707,26 @@ def main(argv: list[str] | None = None) -> int:
     lock = threading.Lock()
     loads: list[float] = []
 
+    if a.resume:
+        for s in plan:
+            with contextlib.suppress(OSError, ValueError):
+                d = a.out / f"run_{s.index:03d}"
+                same = json.loads((d / "spec.json").read_text())
+                same["faults"] = [{**f, "injected_t": None, "note": ""} for f in same["faults"]]
+                if same == asdict(s):
+                    records[s.index] = json.loads((d / "result.json").read_text())
+
     def worker(slot: tuple[int, int]) -> None:
         k = 0
         while True:
+            if a.time_budget is not None and time.time() - t0 > a.time_budget:
+                return
             try:
                 s = todo.get_nowait()
             except queue.Empty:
                 return
+            if s.index in records:
+                continue
             rec = run_in_subprocess(s, a.out, slot, k, a.timing)
             k += 1
             with lock:
@@ -728,6 +746,7 @@ def main(argv: list[str] | None = None) -> int:
     recs = [records[k] for k in sorted(records)]
     console.print(table(recs))
     tot = totals(recs)
+    tot["not_flown"] = [s.index for s in plan if s.index not in records]
     summary = {
         "command": " ".join(["python3", "benchmarks/fault_campaign.py", *(argv or sys.argv[1:])]),
         "seed": a.seed, "runs": a.runs, "parallel": len(slots), "timing": a.timing,
@@ -741,7 +760,10 @@ def main(argv: list[str] | None = None) -> int:
     console.print(json.dumps({k: v for k, v in tot.items()}, indent=None))
     console.print(f"{a.out / 'campaign.json'}; wall {summary['wall_time_s']} s, load average "
                   f"mean {summary['load_average_mean_1min']}")
-    return 0 if tot["targets_met"] == tot["runs"] else 1
+    if tot["not_flown"]:
+        console.print(f"not flown (time budget): {len(tot['not_flown'])} runs; continue with "
+                      "the same command plus --resume")
+    return 0 if tot["targets_met"] == tot["runs"] and not tot["not_flown"] else 1
 
 
 if __name__ == "__main__":
