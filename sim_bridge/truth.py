@@ -9,8 +9,7 @@ it writes, at ``rate_hz`` (20 Hz by default):
 - then ``{"type": "truth", "t": UNIX time s, "sim_t": vehicle clock s, "pos": [e, n, u] m,
   "vel": [ve, vn, vu] m/s, "est_pos": [...], "est_vel": [...]}``: true position and velocity
   (ENU from the vehicle's home) and what the autopilot's estimate reported at that moment
-  (same frame); ``"armed"``: the autopilot's arming state (the emulator writes it; a last line
-  with the final state is written when the vehicle closes).
+  (same frame); ``"armed"``: the autopilot's arming state (the emulator writes it).
 
 Positions are relative to the vehicle's own home; the header's geodetic home converts them to
 any frame (``sitl.report`` converts them to the mission's ENU about its origin). ``t`` is

@@ -23,7 +23,6 @@ the time lost in :attr:`LoopStats.skipped_s`.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import selectors
 import time
@@ -228,13 +227,10 @@ class EmulatedVehicle:
             t.flush()
 
     def close(self) -> None:
-        """Close the transports and the truth log (after a last line: the final state)."""
+        """Close the transports and the truth log."""
         for t in self.transports:
             t.close()
         if self.truth is not None:
-            with contextlib.suppress(OSError, ValueError):
-                self.truth.write(self.now_s, *self.true_enu(), *self.estimate_enu(),
-                                 armed=self.autopilot.armed)
             self.truth.close()
 
 
