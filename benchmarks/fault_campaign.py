@@ -393,10 +393,11 @@ def analyse(spec: RunSpec, run_dir: Path, ids: list[int], fly_code: int | None,
             continue
         up = float(t["pos"][2])
         speed = math.sqrt(sum(float(v) ** 2 for v in t["vel"]))
-        armed = t.get("armed")
-        if up > LANDED_ALT_M or speed > LANDED_SPEED_MPS or armed is not False:
-            not_landed.append(f"{aid}: alt {up:.2f} m, {speed:.2f} m/s, "
-                              f"{'armed' if armed else 'disarmed'}")
+        armed = t.get("armed")  # absent in an emulator without it: position and speed only
+        if up > LANDED_ALT_M or speed > LANDED_SPEED_MPS or armed is True:
+            state = {True: "armed", False: "disarmed", None: "armed ?"}[armed]
+            not_landed.append(f"{aid}: alt {up:.2f} m, {speed:.2f} m/s, {state}, mode "
+                              f"{t.get('mode', '?')}")
     if not_landed:
         misses.append("survivor not landed+disarmed (" + "; ".join(not_landed) + ")")
     if stray:

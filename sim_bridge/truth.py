@@ -9,7 +9,7 @@ it writes, at ``rate_hz`` (20 Hz by default):
 - then ``{"type": "truth", "t": UNIX time s, "sim_t": vehicle clock s, "pos": [e, n, u] m,
   "vel": [ve, vn, vu] m/s, "est_pos": [...], "est_vel": [...]}``: true position and velocity
   (ENU from the vehicle's home) and what the autopilot's estimate reported at that moment
-  (same frame); ``"armed"``: the autopilot's arming state (the emulator writes it).
+  (same frame).
 
 Positions are relative to the vehicle's own home; the header's geodetic home converts them to
 any frame (``sitl.report`` converts them to the mission's ENU about its origin). ``t`` is
@@ -57,22 +57,17 @@ class TruthLog:
         return self._f is not None and sim_t >= self._next_s
 
     def write(self, sim_t: float, pos_enu: np.ndarray, vel_enu: np.ndarray,
-              est_pos_enu: np.ndarray, est_vel_enu: np.ndarray,
-              armed: bool | None = None) -> None:
-        """Write one line (ENU m, m/s from home; ``armed``: the autopilot's arming state, left
-        out when None) and schedule the next one."""
+              est_pos_enu: np.ndarray, est_vel_enu: np.ndarray) -> None:
+        """Write one line (ENU m, m/s from home) and schedule the next one."""
         if self._f is None:
             return
         now = self._clock()
         self._next_s += self.period_s
         if self._next_s <= sim_t:  # fell behind (skipped ticks): restart the schedule
             self._next_s = sim_t + self.period_s
-        rec = {"type": "truth", "t": round(now, 4), "sim_t": round(sim_t, 4),
-               "pos": _r(pos_enu), "vel": _r(vel_enu), "est_pos": _r(est_pos_enu),
-               "est_vel": _r(est_vel_enu)}
-        if armed is not None:
-            rec["armed"] = bool(armed)
-        self._write(rec)
+        self._write({"type": "truth", "t": round(now, 4), "sim_t": round(sim_t, 4),
+                     "pos": _r(pos_enu), "vel": _r(vel_enu), "est_pos": _r(est_pos_enu),
+                     "est_vel": _r(est_vel_enu)})
         self.lines += 1
         if now >= self._next_flush:
             self._f.flush()

@@ -213,8 +213,7 @@ class EmulatedVehicle:
         self.endpoint.service(now_s, self.kinematics)
         self.flush()
         if self.truth is not None and self.truth.due(now_s):
-            self.truth.write(now_s, *self.true_enu(), *self.estimate_enu(),
-                             armed=self.autopilot.armed)
+            self.truth.write(now_s, *self.true_enu(), *self.estimate_enu())
 
     def receive(self, transport: Transport, now_s: float) -> None:
         """Handle what is waiting on ``transport`` and send the replies at once."""
