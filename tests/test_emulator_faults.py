@@ -60,10 +60,14 @@ def test_bad_fault_options_name_the_option() -> None:
 
 def _fly(spec: FaultSpec, seconds: float) -> tuple[list[tuple[float, mavlink.MAVLink_message]],
                                                    float | None]:
-    """An in-process vehicle whose API link is a FaultyTransport on an ephemeral port; a client
-    sends a heartbeat, then COMMAND_LONG (REQUEST_MESSAGE) once; returns what it received and
-    the command's round trip [s]."""
-    v = EmulatedVehicle(27, udp=False, gcs_port=0)
+    """An in-process vehicle whose API link is a FaultyTransport on an ephemeral port, sending
+    to a client on another ephemeral port; the client sends heartbeats, then COMMAND_LONG
+    (REQUEST_MESSAGE) once; returns what it received and the command's round trip [s]."""
+    cli = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    cli.bind(("127.0.0.1", 0))
+    cli.settimeout(0.05)
+    # the client's ephemeral port is the API link's target: nothing else on the host is reached
+    v = EmulatedVehicle(27, udp=False, gcs_port=0, api_target_port=cli.getsockname()[1])
     inner = UdpTransport(v.endpoint.link("api"), 0)
     ft = FaultyTransport(inner, v.endpoint, spec, lambda: v.now_s, seed=3)
     v.transports = [ft]
@@ -71,9 +75,6 @@ def _fly(spec: FaultSpec, seconds: float) -> tuple[list[tuple[float, mavlink.MAV
     stop = threading.Event()
     th = threading.Thread(target=loop.run, args=(stop.is_set,), daemon=True)
     th.start()
-    cli = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    cli.bind(("127.0.0.1", 0))
-    cli.settimeout(0.05)
     mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     target = ("127.0.0.1", inner.sock.getsockname()[1])
     got: list[tuple[float, mavlink.MAVLink_message]] = []
