@@ -625,6 +625,24 @@ def table(records: list[dict[str, Any]]) -> Any:
     return t
 
 
+def markdown(records: list[dict[str, Any]]) -> str:
+    """The per-run table as Markdown (docs/benchmarks.md)."""
+    rows = ["| # | mission | autopilot/response | faults (kind@agent +delay s) | collision | "
+            "survivors landed | left running | data lost | targets | outcome / reason |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in records:
+        faults = ", ".join(f"{f['kind']}@{f['agent']} +{f['delay_s']:g}"
+                           for f in r.get("faults", []))
+        why = "; ".join(r.get("misses") or []) or f"mission: {r.get('mission_reason')}"
+        rows.append(
+            f"| {r.get('index')} | {r.get('mission')} | {r.get('autopilot')}/{r.get('response')} "
+            f"| {faults} | {'YES' if r.get('collision') else 'no'} "
+            f"| {'yes' if r.get('survivors_landed') else 'NO'} "
+            f"| {len(r.get('processes_left') or [])} | {len(r.get('data_lost') or [])} "
+            f"| {'met' if r.get('targets_met') else 'MISS'} | {why.replace('|', '/')[:220]} |")
+    return "\n".join(rows)
+
+
 def totals(records: list[dict[str, Any]]) -> dict[str, Any]:
     by_kind: dict[str, list[int]] = {}
     for r in records:
@@ -665,10 +683,18 @@ def main(argv: list[str] | None = None) -> int:
                     "(continue an interrupted campaign)")
     ap.add_argument("--time-budget", type=float, default=None, metavar="S",
                     help="start no new run after S seconds (the runs not flown are listed)")
+    ap.add_argument("--markdown", action="store_true",
+                    help="print --out/campaign.json's per-run table as Markdown and exit")
     ap.add_argument("--one", type=Path, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     bases = [int(x) for x in a.instance_bases.split(",")]
     zports = [int(x) for x in a.zenoh_ports.split(",")]
+    if a.markdown:
+        data = json.loads((a.out / "campaign.json").read_text())
+        print(markdown(data["records"]))
+        print()
+        print(json.dumps(data["totals"]))
+        return 0
     if a.one is not None:  # one run, in this process
         spec = spec_from_json(json.loads(a.one.read_text()))
         rec = fly_one(spec, a.out, bases[0], zports[0], a.timing)
