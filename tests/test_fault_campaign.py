@@ -41,3 +41,43 @@ def test_ten_run_fault_campaign_meets_the_targets(tmp_path: Path) -> None:
         assert r["data_lost"] == [], where
         assert r["targets_met"], where
     assert res.returncode == 0, res.stderr[-2000:]
+
+
+def _campaign_module():  # noqa: ANN202
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fault_campaign",
+                                                  REPO / "benchmarks/fault_campaign.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["fault_campaign"] = mod  # dataclasses look their module up
+    assert spec.loader is not None
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_plan_is_reproducible_and_covers_every_fault() -> None:
+    fc = _campaign_module()
+    a = fc.make_plan(22, 5, fc.MISSIONS, fc.FAULTS)
+    b = fc.make_plan(22, 5, fc.MISSIONS, fc.FAULTS)
+    assert a == b
+    assert a != fc.make_plan(22, 6, fc.MISSIONS, fc.FAULTS)
+    for block in (a[:11], a[11:]):  # every kind once per len(FAULTS) runs (first faults)
+        assert sorted(r.faults[0].kind for r in block) == sorted(fc.FAULTS)
+    for r in a:
+        assert len({f.agent for f in r.faults}) == len(r.faults)  # distinct targets
+        assert all(fc.FORMATION_DELAY_S[0] <= f.delay_s <= fc.FORMATION_DELAY_S[1]
+                   for f in r.faults)
+
+
+def test_fly_vehicle_args_bad_input_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    from conftest import run_cli
+
+    for args, msg in [(["--vehicle-args", "9=--link-loss 0.2"], "agent 9 is not in the mission"),
+                      (["--vehicle-args", "2"], "is not ID=ARGS"),
+                      (["--vehicle-args", "2=--link-loss 0.2", "--vehicles-in-one-process"],
+                       "one emulator process per vehicle")]:
+        res = run_cli("sim-bridge", "fly", "configs/paper_tetrahedron.toml", "--out",
+                      str(tmp_path / "run"), *args, timeout=60)
+        assert res.returncode == 2, res.stderr
+        assert msg in res.stderr and "Traceback" not in res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1
