@@ -504,6 +504,8 @@ def fly_one(spec: RunSpec, run_dir: Path, instance_base: int, zenoh_port: int,
                     stopped.remove(item)
             time.sleep(0.05)
     finally:
+        for f in pending:
+            f.note = f.note or "the flight ended before its formation phase"
         for _, pid in stopped:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGCONT)
