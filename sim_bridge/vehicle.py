@@ -36,10 +36,12 @@ from flightmodel.estimate import EstimateBatch, derive_seed, estimate_params
 from sim_bridge.airframe import Airframe
 from sim_bridge.autopilot import Autopilot, VehicleState
 from sim_bridge.endpoint import GCS_TARGET_DEFAULT, Endpoint, Kinematics, default_links
+from sim_bridge.faults import FaultSpec, FaultyTransport
 from sim_bridge.params import ParamTable
 from sim_bridge.transport import (
     SerialTransport,
     Transport,
+    UdpTransport,
     open_udp,
     parse_serial_url,
     serial_link,
@@ -83,6 +85,7 @@ class EmulatedVehicle:
         serial: str | None = None,
         udp: bool = True,
         signing_key: bytes | None = None,
+        faults: FaultSpec | None = None,
     ) -> None:
         """Create and bind the vehicle (raises OSError when a port is taken, the serial device
         or the truth log cannot be opened, ValueError on bad arguments). ``response``: a name of
@@ -129,6 +132,12 @@ class EmulatedVehicle:
             if udp:
                 self.transports.extend(open_udp(self.endpoint, instance, api_bind_port,
                                                 gcs_bind_port))
+                if faults is not None and faults.any:
+                    self.transports = [
+                        FaultyTransport(t, self.endpoint, faults, lambda: self.now_s,
+                                        seed=int(derive_seed(seed, instance)))
+                        if isinstance(t, UdpTransport) and t.link.name == "api" else t
+                        for t in self.transports]
             if serial_dev is not None:
                 self.transports.append(SerialTransport(self.endpoint.link("serial"),
                                                        *serial_dev))
