@@ -446,10 +446,13 @@ class Endpoint:
             res = self._set_interval(lk, int(_fin(p[0])), p[1])
         elif cmd == CMD_GET_INTERVAL:
             msgid = int(_fin(p[0]))
-            iv = lk.interval_s.get(msgid)
-            res = ap.Result(ap.ACCEPTED)
-            us = -1 if iv is None else int(iv * 1e6)
-            follow_up = lambda: lk.tx.message_interval_send(msgid, us)  # noqa: E731
+            if 0 <= msgid <= 0xFFFF:  # MESSAGE_INTERVAL.message_id is a uint16
+                iv = lk.interval_s.get(msgid)
+                res = ap.Result(ap.ACCEPTED)
+                us = -1 if iv is None else int(iv * 1e6)
+                follow_up = lambda: lk.tx.message_interval_send(msgid, us)  # noqa: E731
+            else:
+                res = ap.Result(ap.DENIED)
         elif cmd in (CMD_REQUEST_MESSAGE, CMD_REQUEST_CAPABILITIES, CMD_GET_HOME):
             msgid = {CMD_REQUEST_CAPABILITIES: AUTOPILOT_VERSION,
                      CMD_GET_HOME: HOME_POSITION}.get(cmd, int(_fin(p[0])))

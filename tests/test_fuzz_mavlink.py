@@ -427,3 +427,20 @@ def test_sanitised_estimate_stays_finite_counts_bad_samples_and_recovers(samples
     feed_genuine(40)
     np.testing.assert_allclose(link.telemetry().pos_enu_m, true_enu, atol=0.05)
     link._pool.shutdown(wait=False)
+
+
+def test_get_message_interval_for_an_id_beyond_uint16_is_denied_not_raised():
+    """Found by the fuzzing: MAV_CMD_GET_MESSAGE_INTERVAL (510, COMMAND_INT, param1 = 4.3e9, NaN
+    elsewhere) made the MESSAGE_INTERVAL reply overflow its uint16 message_id inside the handler.
+    The command is acknowledged DENIED and nothing raises."""
+    v, t = vehicle("px4", False)
+    frame = (b"\xfd\x1f\x00\x00\x00\xff\xbeK\x00\x00\x9e\xc9\x7f\x7f\x00\x00\xc0\x7f\x00\x00"
+             b"\xc0\x7f\x00\x00\xc0\x7f\x00\x00\x00\x00\x00\x00\x00\x00\x00\x00\xc0\x7f\xfe\x01"
+             b"\x06[\x8e")
+    sent: list = []
+    v.endpoint.receive("api", frame, PEER, t[0])
+    run(v, t, 0.1, sent)
+    assert_sane(v, sent)
+    acks = [m for o in sent for m in (common.MAVLink(None).parse_buffer(o.data) or [])
+            if m.get_type() == "COMMAND_ACK" and m.command == 510]
+    assert acks and all(a.result == 2 for a in acks)  # GET_MESSAGE_INTERVAL: MAV_RESULT_DENIED
