@@ -51,13 +51,47 @@ events (see :mod:`companion.supervisor`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 
+import numpy as np
+
 from companion.status import Phase
 
 ARM_TIMEOUT_S = 10.0  # arming is one command; PX4 itself disarms 10 s after arming on the ground
+AT_START_MAX_SPEED_MPS = 0.5  # READY needs the agent settled at its start point
+
+
+def start_flags(pos_m: np.ndarray, vel_mps: np.ndarray, start_m: np.ndarray,
+                tolerance_m: float, max_speed_mps: float = AT_START_MAX_SPEED_MPS
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """GOTO_START's two tests on the estimate (ENU m, m/s; arrays (..., 3), any batch shape):
+    ``near_start`` = within ``tolerance_m`` of the start point; ``at_start`` = near and the
+    estimated speed at most ``max_speed_mps``. Returns two bool arrays of shape (...)."""
+    near = np.linalg.norm(np.asarray(pos_m, float) - np.asarray(start_m, float),
+                          axis=-1) <= tolerance_m
+    slow = np.linalg.norm(np.asarray(vel_mps, float), axis=-1) <= max_speed_mps
+    return near, near & slow
+
+
+def settle_step(since_s: np.ndarray | float, t_s: float, near_start: np.ndarray | bool,
+                at_start: np.ndarray | bool, settle_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """One step of GOTO_START's settle clock (s; scalars or arrays of one shape).
+
+    ``since_s``: since when the agent has been at its start point (NaN: not there); the clock
+    runs on the position alone (``near_start`` or ``at_start``) and restarts when it leaves.
+    Returns (new ``since_s``, settled): settled = ``at_start`` now (the speed low at this
+    step) and at the start point for at least ``settle_s``: the step that goes to READY.
+    The phase machine calls it for one agent, the flight-model simulator for every agent of
+    every run (:mod:`companion.control.flightsim`)."""
+    there = np.logical_or(near_start, at_start)
+    since = np.asarray(since_s, dtype=float)
+    since = np.where(there, np.where(np.isnan(since), t_s, since), np.nan)
+    with np.errstate(invalid="ignore"):
+        settled = np.logical_and(at_start, t_s - since >= settle_s)
+    return since, settled
 
 _READY_OR_LATER = frozenset({Phase.READY, Phase.FORMATION, Phase.HOLD})
 _FORMATION_PHASES = frozenset({Phase.FORMATION, Phase.HOLD})
@@ -321,14 +355,14 @@ class PhaseMachine:
             elif "takeoff_failed" in ev or elapsed > to.takeoff_s:
                 self._land(t, False, "take-off failed or timed out", x.armed, x.in_air)
         elif ph == Phase.GOTO_START:
-            if not (x.near_start or x.at_start):
-                self._at_start_since = None  # left the start point: the settle clock restarts
-            elif self._at_start_since is None:
-                self._at_start_since = t
+            since, settled = settle_step(
+                math.nan if self._at_start_since is None else self._at_start_since, t,
+                x.near_start, x.at_start, to.start_settle_s)
+            # left the start point: the settle clock restarts
+            self._at_start_since = None if math.isnan(float(since)) else float(since)
             if "offboard_failed" in ev:
                 self._land(t, False, "offboard start refused", x.armed, x.in_air, descend=False)
-            elif x.at_start and self._at_start_since is not None \
-                    and t - self._at_start_since >= to.start_settle_s:
+            elif bool(settled):
                 # settled at the start (not just passing through it): the formation then
                 # starts from rest, with the observer's bias estimate warm. The clock runs on
                 # the position alone (an EKF's velocity noise flickers the speed test: PX4

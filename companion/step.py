@@ -44,7 +44,16 @@ from companion.convergence import ConvergenceTracker
 from companion.formation.safety import safe_command
 from companion.formation.spec import FormationSpec, Gains
 from companion.mesh.table import PeerStatus, PeerView
-from companion.phases import Action, Control, PhaseInputs, PhaseMachine
+from companion.phases import (
+    AT_START_MAX_SPEED_MPS as AT_START_MAX_SPEED_MPS,  # re-exported (companion.agent)
+)
+from companion.phases import (
+    Action,
+    Control,
+    PhaseInputs,
+    PhaseMachine,
+    start_flags,
+)
 from companion.status import Health, Phase
 from companion.supervisor import (
     FLYING,
@@ -56,7 +65,6 @@ from companion.supervisor import (
 )
 from companion.vehicle.link import Telemetry
 
-AT_START_MAX_SPEED_MPS = 0.5  # READY needs the agent settled at its start point
 DISARM_AFTER_LANDED_S = 4.0  # if the autopilot does not auto-disarm after landing
 LINK_FRESH_S = 0.5  # telemetry younger than this sets Health.LINK_OK
 
@@ -490,8 +498,8 @@ def decide(cfg: StepConfig, state: StepState, obs: Observation) -> Decision:
     at_start = near_start = False
     at_alt = False
     if pos is not None:
-        near_start = bool(np.linalg.norm(pos - cfg.start_m) <= cfg.start_tolerance_m)
-        at_start = near_start and bool(np.linalg.norm(vel) <= AT_START_MAX_SPEED_MPS)
+        near, at = start_flags(pos, vel, cfg.start_m, cfg.start_tolerance_m)
+        near_start, at_start = bool(near), bool(at)
         climb = cfg.takeoff_z_m - cfg.spawn_m[2]
         at_alt = bool(pos[2] >= cfg.takeoff_z_m - max(0.3, 0.2 * climb))
     events, state.events = tuple(state.events), []

@@ -30,7 +30,7 @@ _PER_RUN = (
     "dist_err_est_m", "dist_err_true_m", "converged_series", "min_margin_true_m",
     "min_alt_true_m", "converged", "convergence_time_s", "wrong_orientation",
     "final_dist_err_true_m", "final_dist_err_est_m", "final_vol_err_true_m3",
-    "final_speed_rms_mps", "tail_amplitude_m",
+    "final_speed_rms_mps", "tail_amplitude_m", "formation_start_s", "start_failed",
 )
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -62,9 +62,13 @@ def run_job(job: FlightJob) -> Any:
     mission = load_mission(job.mission_path)
     spec = mission.formation_spec()
     fs = flight_setup(mission, job.response, job.autopilot)
+    ph = mission.phases
     cfg = FlightSimConfig(rate_hz=float(mission.mission.rate_hz), duration_s=job.duration_s,
                           keep_runs=job.keep_runs,
-                          max_speed_mps=float(mission.limits.max_speed_mps))
+                          max_speed_mps=float(mission.limits.max_speed_mps),
+                          start_tolerance_m=float(ph.start_tolerance_m),
+                          start_settle_s=float(ph.start_settle_s),
+                          start_timeout_s=float(ph.takeoff_timeout_s))
     return simulate_flight(
         spec, fs.gains, fs.params, job.q0_m, fs.anchor_m,
         response_params(job.response, job.autopilot),
@@ -73,7 +77,20 @@ def run_job(job: FlightJob) -> Any:
         z_min_m=float(mission.limits.geofence_min_alt_m),
         z_max_m=float(mission.limits.geofence_max_alt_m),
         first_run=job.first_run, safety=fs.safety,
+        takeoff_m=takeoff_points(mission, job.q0_m),
     )
+
+
+def takeoff_points(mission: Any, q0_m: np.ndarray) -> np.ndarray:
+    """Where each agent's take-off ends (R, N, 3) ENU m, for formation starts ``q0_m``
+    (R, N, 3): above its spawn point at ``phases.takeoff_alt_m``, or at its start's altitude
+    when that is 0 (as ``companion run`` climbs: :class:`companion.step.StepConfig`)."""
+    q0 = np.asarray(q0_m, dtype=float)
+    spawn = np.asarray(mission.spawns_enu_m(), dtype=float)  # (N, 3)
+    alt = float(mission.phases.takeoff_alt_m)
+    out = np.broadcast_to(spawn, q0.shape).copy()
+    out[..., 2] = alt if alt > 0 else q0[..., 2]
+    return out
 
 
 def run_jobs(jobs: list[FlightJob], workers: int, done: Any = None) -> list[Any]:
@@ -150,6 +167,8 @@ def summary(res: Any) -> dict[str, Any]:
         "min_altitude_m": float(res.min_alt_true_m.min()),
         "max_tail_amplitude_m": float(res.tail_amplitude_m.max()),
         "max_final_speed_mps": float(res.final_speed_rms_mps.max()),
+        "start_failed": int(res.start_failed.sum()),
+        "median_formation_start_s": float(np.median(res.formation_start_s)),
     }
 
 
@@ -238,7 +257,8 @@ def handle_flight(args: argparse.Namespace) -> int:
         "agents": spec.n,
         "seed": args.seed,
         "mirror": bool(args.mirror),
-        "start": how + "; hover, zero velocity",
+        "start": how + "; from hover above the spawns (take-off altitude) through GOTO_START, "
+                 "the start settle and the READY barrier",
         "duration_s": float(duration),
         "rate_hz": float(mission.mission.rate_hz),
         "physics_hz": 250.0,

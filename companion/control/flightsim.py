@@ -16,8 +16,18 @@ What ``companion run`` flies in its formation phase, per agent and control step 
    (:class:`flightmodel.response.PointMassBatch`: the autopilot's lag, limits, drag and
    biases, and the emulator's attitude-tracking lag), integrated at ``physics_hz``.
 
-It starts where ``companion run`` starts its formation phase: every agent hovering at its
-start point, the observer warm (``warmup_s`` of READY hover with the go-to-start point PD).
+Before the formation phase it flies what ``companion run`` flies from the end of its take-off
+(``takeoff_m``: hovering above the spawn point at the take-off altitude): GOTO_START with the
+same speed-limited point PD (:func:`companion.guidance.point_pd_accel`) and the observer
+running, the same settle rule (:func:`companion.phases.start_flags`,
+:func:`companion.phases.settle_step`: at the start point for ``start_settle_s``, slow at the
+last step), READY holding the start point, and the barrier: a run's formation phase begins
+when every one of its agents is READY (checked every record period, ``1 / record_hz``; the
+flight's barrier waits for the peers' phase messages). So the observer's realisation-bias
+estimate is as warm as in the flight (its time constant, about 2 ``bias_filter_s``, is longer
+than a short hover: with 3 s of hover at the starts the flown loop converged 2x sooner than
+the simulated one on the realistic PX4 response). Without ``takeoff_m``: ``warmup_s`` of READY
+hover at the starts.
 Every figure is computed on the TRUTH (margins, collisions, altitude) and on the ESTIMATES the
 companions see (convergence, judged with :mod:`companion.convergence`, the companion's and
 the SITL report's criterion).
@@ -25,6 +35,7 @@ the SITL report's criterion).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -43,6 +54,7 @@ from companion.formation.safety import DEFAULT_SAFETY, SafetyParams, safe_comman
 from companion.formation.spec import FormationSpec, Gains
 from companion.formation.volume import cross
 from companion.guidance import point_pd_accel
+from companion.phases import settle_step, start_flags
 from flightmodel.estimate import EstimateBatch, EstimateParams, derive_seed
 from flightmodel.response import PointMassBatch, ResponseParams
 
@@ -61,11 +73,17 @@ class FlightSimConfig:
     keep_runs: int = 1
     """runs whose full trajectory (true and estimated positions, commands) is kept"""
     warmup_s: float = 3.0
-    """hover at the starts before the formation phase, as ``companion run`` waits at its start
-    point (READY) with the same point PD (:func:`companion.guidance.point_pd_accel`) and the
-    observer running: the formation phase then begins with a warm bias estimate"""
+    """without take-off points only: hover at the starts this long before the formation phase
+    (READY, the point PD, the observer running)"""
     max_speed_mps: float = 3.0
-    """the point PD's speed limit during the warm-up (the mission's limits.max_speed_mps)"""
+    """the point PD's speed limit before the formation (the mission's limits.max_speed_mps)"""
+    start_tolerance_m: float = 0.3
+    """GOTO_START: the start point's tolerance (the mission's phases.start_tolerance_m)"""
+    start_settle_s: float = 2.0
+    """GOTO_START: time at the start point before READY (phases.start_settle_s)"""
+    start_timeout_s: float = 30.0
+    """GOTO_START's bound (phases.takeoff_timeout_s): a run with an agent not READY by then
+    fails (``start_failed``; the flight lands)"""
 
 
 @dataclass
@@ -89,6 +107,8 @@ class FlightResult:
     q_true_m: np.ndarray  # (K, T, N, 3) trajectories of the first K runs (truth)
     q_est_m: np.ndarray  # (K, T, N, 3) (estimates)
     u_mps2: np.ndarray  # (K, T, N, 3) commands sent
+    formation_start_s: np.ndarray  # (R,) s from the end of the take-off to the formation
+    start_failed: np.ndarray  # (R,) bool: some agent not READY within start_timeout_s
 
 
 def _edge_vectors(q: np.ndarray, spec: FormationSpec) -> np.ndarray:
@@ -122,8 +142,11 @@ def simulate_flight(
     z_max_m: float = np.inf,
     progress: Callable[[int, int], None] | None = None,
     first_run: int = 0,
+    takeoff_m: np.ndarray | None = None,
 ) -> FlightResult:
-    """Simulate the flown loop from hover at ``q0_m`` (R, N, 3) (ENU m, zero velocity).
+    """Simulate the flown loop of runs whose agents start the formation at ``q0_m`` (R, N, 3)
+    (ENU m): from hover at ``takeoff_m`` ((N, 3) or (R, N, 3), ENU m: where the take-off
+    ends) through GOTO_START, READY and the barrier, or, without it, from hover at ``q0_m``.
 
     ``gains``, ``params``, ``anchor_m``: as :func:`companion.control.setup.flight_setup`
     gives them (the companion's own); ``response`` / ``estimate``: the vehicle models;
@@ -133,7 +156,8 @@ def simulate_flight(
     ``first_run``: the index of run 0 of this batch in a larger one: run ``first_run + r``
     gets the biases and estimate errors of run ``first_run + r`` of one batch started at run 0
     (per-element keys from the run index), so a batch split into chunks (e.g. over worker
-    processes) gives the result of the whole batch.
+    processes) gives the result of the whole batch. Every series, margin and time of the
+    result is of each run's formation phase (from its own barrier on, ``duration_s`` long).
     """
     q0 = np.asarray(q0_m, dtype=float)
     R, N, _ = q0.shape
@@ -141,16 +165,20 @@ def simulate_flight(
     rule = rule or ConvergenceRule()
     dt = 1.0 / cfg.rate_hz
     sub = max(1, int(round(cfg.physics_hz / cfg.rate_hz)))
-    steps = int(round(cfg.duration_s * cfg.rate_hz))
     every = max(1, int(round(cfg.rate_hz / cfg.record_hz)))
+    # the formation phase: a whole number of record periods
+    steps = every * int(math.ceil(round(cfg.duration_s * cfg.rate_hz) / every))
+    n_rec = steps // every + 1
     keep = min(R, max(0, cfg.keep_runs))
     if first_run < 0:
         raise ValueError(f"simulate_flight: first_run must be >= 0, got {first_run}")
+    goto = params.flight and takeoff_m is not None
+    p_init = np.broadcast_to(np.asarray(takeoff_m, float), q0.shape).copy() if goto else q0
     rng = np.random.default_rng(seed)
     # element keys = flat index in the whole batch (the batches' defaults when first_run = 0)
     flat = np.arange(first_run * N, (first_run + R) * N, dtype=np.int64).reshape(R, N)
     veh = PointMassBatch(response, (R, N), seed=int(rng.integers(2**31)), keys=flat)
-    veh.reset(q0)
+    veh.reset(p_init)
     est_seed = int(rng.integers(2**31))
     est = EstimateBatch(estimate, (R, N),
                         keys=derive_seed(est_seed, flat.reshape(-1)).reshape(R, N))
@@ -159,42 +187,65 @@ def simulate_flight(
     iu, ju = np.triu_indices(N, 1)
     c_pairs = c[iu, ju]
     anchor = np.asarray(anchor_m, float)
+    # the global control step at which each run's formation phase begins (-1: not yet)
+    start_k = np.full(R, -1, dtype=np.int64)
+    if not params.flight:
+        start_k[:] = 0
+    elif not goto:
+        start_k[:] = every * int(math.ceil(max(0.0, cfg.warmup_s) * cfg.rate_hz / every))
+    k_timeout = every * int(math.ceil(max(0.0, cfg.start_timeout_s) * cfg.rate_hz / every))
+    since = np.full((R, N), np.nan)
+    ready = np.zeros((R, N), dtype=bool)
+    start_failed = np.zeros(R, dtype=bool)
     hist: list[tuple[np.ndarray, np.ndarray]] = []
-    rec_t: list[float] = []
     e_est, e_true, v_est, g_est, v_true = [], [], [], [], []
     traj_t, traj_e, traj_u = [], [], []
     min_margin = np.full(R, np.inf)
     min_alt = np.full(R, np.inf)
-    u = np.zeros((R, N, 3))
-    warm = int(round(max(0.0, cfg.warmup_s) * cfg.rate_hz)) if params.flight else 0
+    final_speed = np.full(R, np.nan)
     h = dt / sub
-    for _ in range(warm):  # READY: hold the start point, observer running
-        qe, ve = est.step(veh.p, veh.v, dt)
-        v_own, bias = observer_step(cs, qe, ve, dt, params)
-        u = point_pd_accel(q0, qe, v_own, cfg.max_speed_mps, params.max_accel_mps2) - bias
-        u = safe_commands_view(qe, qe, v_own, v_own, u, c, params.max_accel_mps2, safety,
-                               z_min_m, z_max_m)
-        sent(cs, u)
-        for _ in range(sub):
-            veh.step(u, h)
-    for k in range(steps + 1):
+    k = 0
+    while True:
         qe, ve = est.step(veh.p, veh.v, dt)
         if params.flight:
             v_own, bias = observer_step(cs, qe, ve, dt, params)
         else:
             v_own, bias = ve, np.zeros_like(ve)
-        if not hist:  # before the formation phase: everyone has published its hover state
+        waiting = start_k < 0
+        if goto and waiting.any():
+            # GOTO_START's settle (the phase machine's rule), READY for good once settled;
+            # the barrier: every agent of the run READY
+            near, at = start_flags(qe, ve, q0, cfg.start_tolerance_m)
+            since, settled = settle_step(since, k * dt, near, at, cfg.start_settle_s)
+            ready |= settled
+            if k % every == 0:
+                go = waiting & ready.all(axis=1)
+                if k >= k_timeout:
+                    start_failed |= waiting & ~go
+                    go = waiting
+                start_k[go] = k
+        if not hist:  # everyone has published its state before the first step
             hist = [(qe.copy(), np.array(v_own, float))] * (cfg.delay_steps + 1)
         qs, vs = hist[0]
-        # the law, the anchor on each agent's own view, the flown command: the companion's
-        # own function (companion.step calls it for its row)
-        u = view_formation_command(spec, gains, params, qe, qs, v_own, vs, bias, anchor)
+        form = (start_k >= 0) & (k >= start_k)
+        u = np.zeros((R, N, 3))
+        if form.all():
+            u = view_formation_command(spec, gains, params, qe, qs, v_own, vs, bias, anchor)
+        else:
+            # READY / GOTO_START: hold or fly to the start point, the observer running
+            w = ~form
+            u[w] = point_pd_accel(q0[w], qe[w], v_own[w], cfg.max_speed_mps,
+                                  params.max_accel_mps2) - bias[w]
+            if form.any():
+                # the law, the anchor on each agent's own view, the flown command: the
+                # companion's own function (companion.step calls it for its row)
+                u[form] = view_formation_command(spec, gains, params, qe[form], qs[form],
+                                                 v_own[form], vs[form], bias[form], anchor)
         u = safe_commands_view(qe, qs, v_own, vs, u, c, params.max_accel_mps2, safety,
                                z_min_m, z_max_m)
         sent(cs, u)
         hist = hist[1:] + [(qe.copy(), np.array(v_own, float))]
-        if k % every == 0 or k == steps:
-            rec_t.append(k * dt)
+        if k % every == 0:
             e_est.append(_edge_vectors(qe, spec))
             e_true.append(_edge_vectors(veh.p, spec))
             v_est.append(_volumes(qe, spec) - t.alpha)
@@ -207,23 +258,40 @@ def simulate_flight(
                 traj_t.append(veh.p[:keep].copy())
                 traj_e.append(qe[:keep].copy())
                 traj_u.append(u[:keep].copy())
-        if k == steps:
+            ends = (start_k >= 0) & (k == start_k + steps)  # runs at their window's end
+            if ends.any():
+                sp = np.linalg.norm(veh.v[ends], axis=-1)
+                final_speed[ends] = np.sqrt((sp**2).mean(axis=-1))
+        if not (start_k < 0).any() and k >= int(start_k.max()) + steps:
             break
-        h = dt / sub
+        active = form & (k - start_k < steps)  # runs inside their formation phase
         for _ in range(sub):
             veh.step(u, h)
-            d = np.linalg.norm(veh.p[:, ju, :] - veh.p[:, iu, :], axis=-1) - c_pairs
-            np.minimum(min_margin, d.min(axis=-1, initial=np.inf), out=min_margin)
-            np.minimum(min_alt, veh.p[..., 2].min(axis=-1), out=min_alt)
+            if active.any():
+                d = np.linalg.norm(veh.p[:, ju, :] - veh.p[:, iu, :], axis=-1) - c_pairs
+                dmin = np.where(active, d.min(axis=-1, initial=np.inf), np.inf)
+                np.minimum(min_margin, dmin, out=min_margin)
+                zmin = np.where(active, veh.p[..., 2].min(axis=-1), np.inf)
+                np.minimum(min_alt, zmin, out=min_alt)
+        k += 1
         if progress is not None:
-            progress(k + 1, steps)
+            total = (int(start_k.max()) if not (start_k < 0).any() else k_timeout) + steps
+            progress(min(k, total), total)
 
-    tr = np.asarray(rec_t)
-    E_est = np.stack(e_est)  # (T, R, E)
-    E_true = np.stack(e_true)
-    V_est = np.stack(v_est)  # (T, R, L)
-    V_true = np.stack(v_true)
-    conv = converged_series(rule, tr, E_est, t.ed, V_est, t.alpha, np.stack(g_est))  # (T, R)
+    # each run's own formation window of the records taken every `every` steps
+    idx = start_k[None, :] // every + np.arange(n_rec)[:, None]  # (T, R)
+
+    def window(series: list[np.ndarray]) -> np.ndarray:
+        a = np.stack(series)  # (J, R, ...)
+        return np.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=0)
+
+    tr = np.arange(n_rec) * every * dt
+    E_est = window(e_est)  # (T, R, E)
+    E_true = window(e_true)
+    V_est = window(v_est)  # (T, R, L)
+    V_true = window(v_true)
+    conv = converged_series(rule, tr, E_est, t.ed, V_est, t.alpha, window(g_est))  # (T, R)
+    conv = conv & ~start_failed[None, :]
     T = len(tr)
     conv_end = conv[-1]
     last_bad = np.where((~conv).any(axis=0), T - 1 - np.argmax((~conv)[::-1], axis=0), -1)
@@ -234,14 +302,15 @@ def simulate_flight(
     amp = derr_true[:, tail].max(axis=1) - derr_true[:, tail].min(axis=1)
     sign_ok = (np.sign(V_true[-1] + t.alpha) == np.sign(t.alpha)).all(axis=-1)
     if keep:
-        qt = np.stack(traj_t, axis=1)
-        qe_k = np.stack(traj_e, axis=1)
-        uk = np.stack(traj_u, axis=1)
+        kidx = idx[:, :keep]  # (T, K)
+
+        def kept(series: list[np.ndarray]) -> np.ndarray:
+            a = np.stack(series)  # (J, K, N, 3)
+            return np.swapaxes(np.take_along_axis(a, kidx[:, :, None, None], axis=0), 0, 1)
+
+        qt, qe_k, uk = kept(traj_t), kept(traj_e), kept(traj_u)
     else:
         qt = qe_k = uk = np.zeros((0, T, N, 3))
-    # the true speed in the last 10 s from the recorded (estimate-free) error series is not
-    # enough: measure it on the vehicles' own velocity at the end and on the kept runs
-    speed = np.linalg.norm(veh.v, axis=-1)
     return FlightResult(
         t_s=tr,
         dist_err_est_m=derr_est,
@@ -255,9 +324,11 @@ def simulate_flight(
         final_dist_err_true_m=derr_true[:, -1],
         final_dist_err_est_m=derr_est[:, -1],
         final_vol_err_true_m3=np.abs(V_true[-1]).max(axis=-1, initial=0.0),
-        final_speed_rms_mps=np.sqrt((speed**2).mean(axis=-1)),
+        final_speed_rms_mps=final_speed,  # the true speed at the window's end
         tail_amplitude_m=amp,
         q_true_m=qt,
         q_est_m=qe_k,
         u_mps2=uk,
+        formation_start_s=start_k * dt,
+        start_failed=start_failed,
     )
