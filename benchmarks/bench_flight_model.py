@@ -130,6 +130,16 @@ def _f(v: float | None, fmt: str = "{:.1f}") -> str:
     return "-" if v is None else fmt.format(v)
 
 
+def _agree(flights: list, sim: dict | None) -> str:
+    """Do the verdicts agree? Flight: most flights succeeded; simulator: most runs converged
+    (each a majority; "-" without both)."""
+    if not flights or not sim or not sim.get("runs"):
+        return "-"
+    fly_ok = 2 * sum(bool(fr and fr.get("success")) for fr, _ in flights) > len(flights)
+    sim_ok = 2 * int(sim["converged"]) > int(sim["runs"])
+    return ("yes" if fly_ok == sim_ok else "no") + f" ({'success' if fly_ok else 'failure'})"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("missions", nargs="*", type=Path)
@@ -177,7 +187,7 @@ def main() -> int:
     hdr = ("config", "response", "autopilot", "fly success", "fly t_conv s (median: each)",
            "fly margin m (formation / flight, smallest)", "sim conv",
            "sim t_conv s (median [p10-p90])", "sim margin m (min / p50)",
-           "|t_sim - t_fly| / t_fly (medians)")
+           "|t_sim - t_fly| / t_fly (medians)", "verdicts agree")
     lines = []
     for name, resp, apn, flights, sim in rows:
         frs = [fr for fr, _ in flights if fr]
@@ -204,6 +214,7 @@ def main() -> int:
             "-" if not sim else (f"{sim['min_margin_m']:.3f}" + (
                 f" / {sim['min_margin_p50_m']:.3f}" if sim["runs"] > 1 else "")),
             "-" if rel is None else f"{100 * rel:.0f} %",
+            _agree(flights, sim),
         ))
     if args.markdown:
         print("| " + " | ".join(hdr) + " |")

@@ -12,8 +12,8 @@ CONNECT          ``connect_ok`` event                   phases.connect_timeout_s
 WAIT_HEALTHY     ``healthy`` flag                       phases.healthy_timeout_s   ABORTED (fail)
 ARM              ``armed`` flag                         ``ARM_TIMEOUT_S``          ABORTED (fail)
 TAKEOFF          ``at_takeoff_alt`` flag                phases.takeoff_timeout_s   LAND (fail)
-GOTO_START       ``near_start`` for start_settle_s,     phases.takeoff_timeout_s   LAND (fail)
-                 then ``at_start``
+GOTO_START       near the start for start_settle_s      phases.takeoff_timeout_s   LAND (fail)
+                 (``settle_step``), then ``at_start``
 READY            every peer READY, FORMATION or HOLD    phases.barrier_timeout_s   LAND (fail)
 FORMATION        every agent CONVERGED (-> HOLD)        mission.duration_s         LAND (fail)
 HOLD             converged continuously for hold_s      mission.duration_s         LAND (fail)
@@ -64,31 +64,45 @@ ARM_TIMEOUT_S = 10.0  # arming is one command; PX4 itself disarms 10 s after arm
 AT_START_MAX_SPEED_MPS = 0.5  # READY needs the agent settled at its start point
 
 
+START_EXIT_FACTOR = 2.0
+"""The settle clock's hysteresis: it starts within ``start_tolerance_m`` of the start point and
+restarts only when the agent is further than this many times that tolerance from it. A PX4
+EKF2 estimate wanders 0.15-0.36 m (std, east) about a held point, so with one radius the
+clock restarted every second and an agent never settled for 2 s (SITL, realistic PX4: "start
+point not reached within takeoff_timeout_s")."""
+
+
 def start_flags(pos_m: np.ndarray, vel_mps: np.ndarray, start_m: np.ndarray,
                 tolerance_m: float, max_speed_mps: float = AT_START_MAX_SPEED_MPS
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """GOTO_START's two tests on the estimate (ENU m, m/s; arrays (..., 3), any batch shape):
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """GOTO_START's tests on the estimate (ENU m, m/s; arrays (..., 3), any batch shape):
     ``near_start`` = within ``tolerance_m`` of the start point; ``at_start`` = near and the
-    estimated speed at most ``max_speed_mps``. Returns two bool arrays of shape (...)."""
-    near = np.linalg.norm(np.asarray(pos_m, float) - np.asarray(start_m, float),
-                          axis=-1) <= tolerance_m
+    estimated speed at most ``max_speed_mps``; ``inside_start`` = within
+    :data:`START_EXIT_FACTOR` x ``tolerance_m``. Returns three bool arrays of shape (...)."""
+    dist = np.linalg.norm(np.asarray(pos_m, float) - np.asarray(start_m, float), axis=-1)
+    near = dist <= tolerance_m
     slow = np.linalg.norm(np.asarray(vel_mps, float), axis=-1) <= max_speed_mps
-    return near, near & slow
+    return near, near & slow, dist <= START_EXIT_FACTOR * tolerance_m
 
 
 def settle_step(since_s: np.ndarray | float, t_s: float, near_start: np.ndarray | bool,
-                at_start: np.ndarray | bool, settle_s: float) -> tuple[np.ndarray, np.ndarray]:
+                at_start: np.ndarray | bool, settle_s: float,
+                inside_start: np.ndarray | bool = False) -> tuple[np.ndarray, np.ndarray]:
     """One step of GOTO_START's settle clock (s; scalars or arrays of one shape).
 
-    ``since_s``: since when the agent has been at its start point (NaN: not there); the clock
-    runs on the position alone (``near_start`` or ``at_start``) and restarts when it leaves.
-    Returns (new ``since_s``, settled): settled = ``at_start`` now (the speed low at this
-    step) and at the start point for at least ``settle_s``: the step that goes to READY.
-    The phase machine calls it for one agent, the flight-model simulator for every agent of
-    every run (:mod:`companion.control.flightsim`)."""
+    ``since_s``: since when the agent has been at its start point (NaN: not there). The clock
+    runs on the position alone: it starts when the agent is within the tolerance
+    (``near_start`` or ``at_start``) and keeps running while it is within the exit radius
+    (``inside_start``, or within the tolerance); further out it restarts. Returns (new
+    ``since_s``, settled): settled = ``at_start`` now (the speed low at this step) and the
+    clock at ``settle_s`` or more: the step that goes to READY. The phase machine calls it for
+    one agent, the flight-model simulator for every agent of every run
+    (:mod:`companion.control.flightsim`)."""
     there = np.logical_or(near_start, at_start)
+    keep = np.logical_or(there, inside_start)
     since = np.asarray(since_s, dtype=float)
-    since = np.where(there, np.where(np.isnan(since), t_s, since), np.nan)
+    since = np.where(keep, np.where(np.isnan(since), np.where(there, t_s, np.nan), since),
+                     np.nan)
     with np.errstate(invalid="ignore"):
         settled = np.logical_and(at_start, t_s - since >= settle_s)
     return since, settled
@@ -184,6 +198,7 @@ class PhaseInputs:
     at_takeoff_alt: bool = False
     at_start: bool = False
     near_start: bool = False  # within the start tolerance (position only: the settle clock)
+    inside_start: bool = False  # within START_EXIT_FACTOR x the tolerance (the clock runs on)
     peer_phases: Mapping[int, Phase] = field(default_factory=dict)
     converged: Mapping[int, bool] = field(default_factory=dict)
     events: tuple[str, ...] = ()
@@ -357,7 +372,7 @@ class PhaseMachine:
         elif ph == Phase.GOTO_START:
             since, settled = settle_step(
                 math.nan if self._at_start_since is None else self._at_start_since, t,
-                x.near_start, x.at_start, to.start_settle_s)
+                x.near_start, x.at_start, to.start_settle_s, x.inside_start)
             # left the start point: the settle clock restarts
             self._at_start_since = None if math.isnan(float(since)) else float(since)
             if "offboard_failed" in ev:

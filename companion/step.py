@@ -495,11 +495,11 @@ def decide(cfg: StepConfig, state: StepState, obs: Observation) -> Decision:
     converged[cfg.agent_id] = own_conv
 
     # phases
-    at_start = near_start = False
+    at_start = near_start = inside_start = False
     at_alt = False
     if pos is not None:
-        near, at = start_flags(pos, vel, cfg.start_m, cfg.start_tolerance_m)
-        near_start, at_start = bool(near), bool(at)
+        near, at, inside = start_flags(pos, vel, cfg.start_m, cfg.start_tolerance_m)
+        near_start, at_start, inside_start = bool(near), bool(at), bool(inside)
         climb = cfg.takeoff_z_m - cfg.spawn_m[2]
         at_alt = bool(pos[2] >= cfg.takeoff_z_m - max(0.3, 0.2 * climb))
     events, state.events = tuple(state.events), []
@@ -513,6 +513,7 @@ def decide(cfg: StepConfig, state: StepState, obs: Observation) -> Decision:
             at_takeoff_alt=at_alt,
             at_start=at_start,
             near_start=near_start,
+            inside_start=inside_start,
             peer_phases=obs.peer_phases,
             converged=converged,
             events=events,

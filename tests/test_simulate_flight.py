@@ -156,3 +156,70 @@ def test_configured_starts_draw_noise_per_run(tmp_path: Path) -> None:
     line = one_error_line(run_cli("companion", "simulate", PAPER, "--starts", "grid",
                                   "--out", str(tmp_path)))
     assert "--starts" in line and "configured" in line
+
+
+def test_settle_clock_runs_on_position_and_ends_on_a_slow_step() -> None:
+    """GOTO_START's settle rule (one definition for the phase machine and the simulator)."""
+    from companion.phases import START_EXIT_FACTOR, settle_step, start_flags
+
+    near, at, inside = start_flags(
+        np.array([[0.0, 0.0, 5.1], [0.0, 0.0, 5.1], [0.5, 0.0, 5.0], [1.0, 0.0, 5.0]]),
+        np.array([[0.0, 0.0, 0.1], [0.9, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+        np.array([0.0, 0.0, 5.0]), 0.3)
+    assert START_EXIT_FACTOR == 2.0
+    assert near.tolist() == [True, True, False, False]
+    assert at.tolist() == [True, False, False, False]
+    assert inside.tolist() == [True, True, True, False]
+    since = np.full(3, np.nan)
+    yes, no = np.array([True] * 3), np.array([False] * 3)
+    # 0: near and slow; 1: near but fast at t = 2 s; 2: wanders out to the exit radius at
+    # t = 1 s (the clock runs on) and is back and slow at t = 2 s
+    steps = ((0.0, yes, yes, yes), (1.0, np.array([True, True, False]),
+                                    np.array([True, False, False]), yes),
+             (2.0, yes, np.array([True, False, True]), yes))
+    for t, nr, a, ins in steps:
+        since, settled = settle_step(since, t, nr, a, 2.0, ins)
+    assert since.tolist() == [0.0, 0.0, 0.0] and settled.tolist() == [True, False, True]
+    # beyond the exit radius the clock restarts; inside it alone it does not start
+    since, settled = settle_step(since, 3.0, np.array([False, True, False]),
+                                 np.array([False, True, False]), 2.0, no)
+    assert np.isnan(since[0]) and np.isnan(since[2]) and settled.tolist() == [False, True, False]
+    since, _ = settle_step(since, 4.0, no, no, 2.0, yes)
+    assert np.isnan(since[0])
+
+
+def _paper_setup(response: str):
+    from companion.commands.simulate_flight import takeoff_points
+    from companion.config import load_mission
+    from companion.control.setup import flight_setup
+    from flightmodel.estimate import estimate_params
+    from flightmodel.response import response_params
+
+    m = load_mission(PAPER)
+    q0 = np.array([a.start for a in m.agents], float)[None].repeat(2, axis=0)
+    fs = flight_setup(m, response, "px4")
+    return (m, m.formation_spec(), fs, q0, takeoff_points(m, q0),
+            response_params(response, "px4"), estimate_params("auto", "px4", response))
+
+
+def test_flight_model_flies_to_the_start_and_waits_for_the_barrier() -> None:
+    """From the take-off points the formation begins only once every agent has been at its
+    start point for start_settle_s; a start not reached in time fails the run."""
+    from companion.control.flightsim import FlightSimConfig, simulate_flight
+
+    m, spec, fs, q0, tk, resp, est = _paper_setup("ideal")
+    assert np.allclose(tk[..., :2], np.array(m.spawns_enu_m())[None, :, :2])
+    cfg = FlightSimConfig(duration_s=12.0, start_settle_s=2.0, start_tolerance_m=0.3)
+    r = simulate_flight(spec, fs.gains, fs.params, q0, fs.anchor_m, resp, est, cfg,
+                        takeoff_m=tk)
+    # the farthest agent flies >= 1 m at <= 3 m/s, then settles 2 s
+    far = float(np.linalg.norm(q0[0] - tk[0], axis=-1).max())
+    assert far > 1.0 and (r.formation_start_s >= 2.0 + far / 3.0).all()
+    assert not r.start_failed.any() and r.converged.all()
+    # at the formation start the true positions are at the starts (within the tolerance)
+    assert np.linalg.norm(r.q_true_m[0, 0] - q0[0], axis=-1).max() <= 0.3 + 1e-6
+    short = FlightSimConfig(duration_s=12.0, start_timeout_s=1.0)
+    f = simulate_flight(spec, fs.gains, fs.params, q0, fs.anchor_m, resp, est, short,
+                        takeoff_m=tk)
+    assert f.start_failed.all() and not f.converged.any()
+    assert np.allclose(f.formation_start_s, 1.0)

@@ -215,8 +215,8 @@ def simulate_flight(
         if goto and waiting.any():
             # GOTO_START's settle (the phase machine's rule), READY for good once settled;
             # the barrier: every agent of the run READY
-            near, at = start_flags(qe, ve, q0, cfg.start_tolerance_m)
-            since, settled = settle_step(since, k * dt, near, at, cfg.start_settle_s)
+            near, at, inside = start_flags(qe, ve, q0, cfg.start_tolerance_m)
+            since, settled = settle_step(since, k * dt, near, at, cfg.start_settle_s, inside)
             ready |= settled
             if k % every == 0:
                 go = waiting & ready.all(axis=1)
