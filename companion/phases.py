@@ -12,8 +12,8 @@ CONNECT          ``connect_ok`` event                   phases.connect_timeout_s
 WAIT_HEALTHY     ``healthy`` flag                       phases.healthy_timeout_s   ABORTED (fail)
 ARM              ``armed`` flag                         ``ARM_TIMEOUT_S``          ABORTED (fail)
 TAKEOFF          ``at_takeoff_alt`` flag                phases.takeoff_timeout_s   LAND (fail)
-GOTO_START       ``near_start`` for start_settle_s,     phases.takeoff_timeout_s   LAND (fail)
-                 then ``at_start``
+GOTO_START       near the start for start_settle_s      phases.takeoff_timeout_s   LAND (fail)
+                 (``settle_step``), then ``at_start``
 READY            every peer READY, FORMATION or HOLD    phases.barrier_timeout_s   LAND (fail)
 FORMATION        every agent CONVERGED (-> HOLD)        mission.duration_s         LAND (fail)
 HOLD             converged continuously for hold_s      mission.duration_s         LAND (fail)
@@ -51,13 +51,61 @@ events (see :mod:`companion.supervisor`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 
+import numpy as np
+
 from companion.status import Phase
 
 ARM_TIMEOUT_S = 10.0  # arming is one command; PX4 itself disarms 10 s after arming on the ground
+AT_START_MAX_SPEED_MPS = 0.5  # READY needs the agent settled at its start point
+
+
+START_EXIT_FACTOR = 2.0
+"""The settle clock's hysteresis: it starts within ``start_tolerance_m`` of the start point and
+restarts only when the agent is further than this many times that tolerance from it. A PX4
+EKF2 estimate wanders 0.15-0.36 m (std, east) about a held point, so with one radius the
+clock restarted every second and an agent never settled for 2 s (SITL, realistic PX4: "start
+point not reached within takeoff_timeout_s")."""
+
+
+def start_flags(pos_m: np.ndarray, vel_mps: np.ndarray, start_m: np.ndarray,
+                tolerance_m: float, max_speed_mps: float = AT_START_MAX_SPEED_MPS
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """GOTO_START's tests on the estimate (ENU m, m/s; arrays (..., 3), any batch shape):
+    ``near_start`` = within ``tolerance_m`` of the start point; ``at_start`` = near and the
+    estimated speed at most ``max_speed_mps``; ``inside_start`` = within
+    :data:`START_EXIT_FACTOR` x ``tolerance_m``. Returns three bool arrays of shape (...)."""
+    dist = np.linalg.norm(np.asarray(pos_m, float) - np.asarray(start_m, float), axis=-1)
+    near = dist <= tolerance_m
+    slow = np.linalg.norm(np.asarray(vel_mps, float), axis=-1) <= max_speed_mps
+    return near, near & slow, dist <= START_EXIT_FACTOR * tolerance_m
+
+
+def settle_step(since_s: np.ndarray | float, t_s: float, near_start: np.ndarray | bool,
+                at_start: np.ndarray | bool, settle_s: float,
+                inside_start: np.ndarray | bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """One step of GOTO_START's settle clock (s; scalars or arrays of one shape).
+
+    ``since_s``: since when the agent has been at its start point (NaN: not there). The clock
+    runs on the position alone: it starts when the agent is within the tolerance
+    (``near_start`` or ``at_start``) and keeps running while it is within the exit radius
+    (``inside_start``, or within the tolerance); further out it restarts. Returns (new
+    ``since_s``, settled): settled = ``at_start`` now (the speed low at this step) and the
+    clock at ``settle_s`` or more: the step that goes to READY. The phase machine calls it for
+    one agent, the flight-model simulator for every agent of every run
+    (:mod:`companion.control.flightsim`)."""
+    there = np.logical_or(near_start, at_start)
+    keep = np.logical_or(there, inside_start)
+    since = np.asarray(since_s, dtype=float)
+    since = np.where(keep, np.where(np.isnan(since), np.where(there, t_s, np.nan), since),
+                     np.nan)
+    with np.errstate(invalid="ignore"):
+        settled = np.logical_and(at_start, t_s - since >= settle_s)
+    return since, settled
 
 _READY_OR_LATER = frozenset({Phase.READY, Phase.FORMATION, Phase.HOLD})
 _FORMATION_PHASES = frozenset({Phase.FORMATION, Phase.HOLD})
@@ -150,6 +198,7 @@ class PhaseInputs:
     at_takeoff_alt: bool = False
     at_start: bool = False
     near_start: bool = False  # within the start tolerance (position only: the settle clock)
+    inside_start: bool = False  # within START_EXIT_FACTOR x the tolerance (the clock runs on)
     peer_phases: Mapping[int, Phase] = field(default_factory=dict)
     converged: Mapping[int, bool] = field(default_factory=dict)
     events: tuple[str, ...] = ()
@@ -321,14 +370,14 @@ class PhaseMachine:
             elif "takeoff_failed" in ev or elapsed > to.takeoff_s:
                 self._land(t, False, "take-off failed or timed out", x.armed, x.in_air)
         elif ph == Phase.GOTO_START:
-            if not (x.near_start or x.at_start):
-                self._at_start_since = None  # left the start point: the settle clock restarts
-            elif self._at_start_since is None:
-                self._at_start_since = t
+            since, settled = settle_step(
+                math.nan if self._at_start_since is None else self._at_start_since, t,
+                x.near_start, x.at_start, to.start_settle_s, x.inside_start)
+            # left the start point: the settle clock restarts
+            self._at_start_since = None if math.isnan(float(since)) else float(since)
             if "offboard_failed" in ev:
                 self._land(t, False, "offboard start refused", x.armed, x.in_air, descend=False)
-            elif x.at_start and self._at_start_since is not None \
-                    and t - self._at_start_since >= to.start_settle_s:
+            elif bool(settled):
                 # settled at the start (not just passing through it): the formation then
                 # starts from rest, with the observer's bias estimate warm. The clock runs on
                 # the position alone (an EKF's velocity noise flickers the speed test: PX4
