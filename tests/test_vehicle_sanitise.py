@@ -58,6 +58,24 @@ def test_consistent_new_track_reseeds_after_a_few_samples() -> None:
     assert s.counters["telemetry_reseeds"] == 1
 
 
+def test_a_burst_of_zeroed_samples_in_flight_is_rejected_and_never_reseeds() -> None:
+    """Found by the fault campaign: a 1 s burst of all-zero LOCAL_POSITION_NED (position and
+    velocity exactly 0, the vehicle 5 m up) re-seeded the stream after reseed_after samples, the
+    estimate sat on the ground and the altitude floor pushed the vehicle up into its neighbour.
+    Zeroed samples are rejected for the whole burst and the genuine track continues after it."""
+    s = TelemetrySanitiser(Plausibility(reseed_after=5))
+    here = np.array([2.0, 1.0, -5.0])
+    assert s.check_local(0, here, np.zeros(3)) is None
+    out = [s.check_local((k + 1) * 20 * MS, np.zeros(3), np.zeros(3)) for k in range(50)]
+    assert out == ["zeroed"] * 50
+    assert s.counters["telemetry_reseeds"] == 0 and s.counters["rejected_zeroed"] == 50
+    assert s.check_local(1020 * MS, here + 0.05, np.array([0.1, 0.0, 0.0])) is None
+    # on the ground at the EKF origin, exact zeros are an honest sample
+    g = TelemetrySanitiser()
+    assert g.check_local(0, np.zeros(3), np.zeros(3)) is None
+    assert g.check_local(20 * MS, np.zeros(3), np.zeros(3)) is None
+
+
 def test_time_backwards_and_implausible_speed() -> None:
     s = TelemetrySanitiser()
     assert s.check_local(100 * MS, np.zeros(3), np.zeros(3)) is None

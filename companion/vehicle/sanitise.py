@@ -44,7 +44,11 @@ __all__ = [
 ]
 
 #: rejection reasons (counter names are ``rejected_<reason>``)
-REASONS = ("nonfinite", "null_island", "implausible", "time_backwards", "jump")
+REASONS = ("nonfinite", "null_island", "implausible", "time_backwards", "jump", "zeroed")
+
+#: a local sample of exactly zero position and velocity is a defaulted or zeroed message, not
+#: an estimate, once the last accepted position is farther than this from the EKF origin (m)
+ZEROED_AWAY_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -130,6 +134,12 @@ class TelemetrySanitiser:
             return self._reject("nonfinite")
         if float(np.linalg.norm(v)) > lim.v_max or float(np.linalg.norm(p)) > lim.max_range_m:
             return self._reject("implausible")
+        last = self._local.last_pos
+        if (not np.any(p) and not np.any(v) and last is not None
+                and float(np.linalg.norm(last)) > ZEROED_AWAY_M):
+            # exact zeros away from the origin: never an estimate, and never a track to re-seed
+            # on (a burst of them would otherwise pass as an EKF reset after reseed_after)
+            return self._reject("zeroed")
         return self._track(self._local, t_ns, p)
 
     def check_global(self, t_ns: int, lat_deg: float, lon_deg: float, alt_m: float,
