@@ -48,6 +48,9 @@ API_PORT_BASE = 14540  # the vehicle of instance I sends to 127.0.0.1:(14540 + I
 MAX_INSTANCE = 39  # instance >= 40 would bind 14580 + I = 14540 + (I + 40)
 STARTUP_MARGIN_S = 30.0  # added to the mission's phase timeouts for the default --timeout
 FAILURE_GRACE_S = 10.0  # after one companion fails, time the others get to finish on their own
+# after the companions exited, time a vehicle still in the air (landing under its autopilot's
+# failsafe: a companion that froze, then exited) gets to touch down before the emulators stop
+LANDING_WAIT_S = 60.0
 STOP_GRACE_S = 10.0  # SIGTERM -> SIGKILL (a companion first commands HOLD/LAND, then closes)
 VEHICLE_READY_TIMEOUT_S = 30.0  # emulators print "... ready" once bound
 COMPANION_STAGGER_S = 0.25  # delay between companion starts
@@ -498,6 +501,32 @@ class Launcher:
                 return late if reason is None else f"{reason}; then {late}"
             time.sleep(0.2)
 
+    def vehicles_airborne(self) -> list[int]:
+        """Agents whose emulated vehicle is alive and, by the last line of its truth log, armed
+        and not landed (a vehicle whose log has no ``armed``/``landed`` field counts as down)."""
+        alive = {c.agent for c in self.children if c.role == "vehicle" and c.poll() is None}
+        if any(c.role == "swarm" and c.poll() is None for c in self.children):
+            alive = set(self.ids)
+        out = []
+        for agent in self.ids:
+            if agent not in alive:
+                continue
+            last = _last_json_line(self.truth_path(agent))
+            if last is not None and last.get("armed") is True and last.get("landed") is False:
+                out.append(agent)
+        return out
+
+    def wait_vehicles_down(self, deadline_s: float, on_tick: Callable[[], None]) -> list[int]:
+        """Wait, until ``deadline_s`` (monotonic), for every vehicle still airborne after its
+        companion exited (an autopilot failsafe landing it) to land or disarm; returns the
+        agents still airborne at the deadline."""
+        while True:
+            up = self.vehicles_airborne()
+            if not up or time.monotonic() > deadline_s:
+                return up
+            on_tick()
+            time.sleep(0.2)
+
     def exit_codes(self) -> dict[int, int | None]:
         """Companion exit status per agent id (None: stopped by the launcher / still running)."""
         out: dict[int, int | None] = {}
@@ -702,6 +731,16 @@ def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
         if reason is None:
             launcher.start_companions()
             reason = launcher.watch(t0 + opts.timeout_s, progress, tick)
+            if launcher.vehicles_airborne():
+                up = launcher.vehicles_airborne()
+                echo(f"companions done; waiting for vehicle(s) of agent(s) {up} still landing "
+                     "under their autopilot's failsafe")
+                still = launcher.wait_vehicles_down(
+                    min(t0 + opts.timeout_s, time.monotonic() + LANDING_WAIT_S), tick
+                )
+                if still and reason is None:
+                    reason = (f"vehicle(s) of agent(s) {still} still in the air "
+                              f"{LANDING_WAIT_S:.0f} s after their companions exited")
     except Interrupted as exc:
         interrupted = True
         reason = f"interrupted by {exc.signame}"
@@ -801,3 +840,23 @@ def summary_lines(report: dict[str, Any], out_dir: Path, plots: list[Path]) -> l
     verdict = "SUCCESS" if report["success"] else f"FAILED: {report['reason']}"
     lines.append(verdict)
     return lines
+
+
+def _last_json_line(path: Path, tail_bytes: int = 4096) -> dict[str, Any] | None:
+    """The last complete JSON object line of ``path`` (reads only its tail), or None."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - tail_bytes))
+            lines = f.read().splitlines()
+    except OSError:
+        return None
+    for raw in reversed(lines):
+        try:
+            obj = json.loads(raw)
+        except ValueError:
+            continue
+        if isinstance(obj, dict):
+            return obj
+    return None
