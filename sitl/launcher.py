@@ -51,6 +51,7 @@ FAILURE_GRACE_S = 10.0  # after one companion fails, time the others get to fini
 # after the companions exited, time a vehicle still in the air (landing under its autopilot's
 # failsafe: a companion that froze, then exited) gets to touch down before the emulators stop
 LANDING_WAIT_S = 60.0
+LANDING_MODES = ("LAND", "RTL")  # the emulator's mode names of an autopilot coming down
 STOP_GRACE_S = 10.0  # SIGTERM -> SIGKILL (a companion first commands HOLD/LAND, then closes)
 VEHICLE_READY_TIMEOUT_S = 30.0  # emulators print "... ready" once bound
 COMPANION_STAGGER_S = 0.25  # delay between companion starts
@@ -502,8 +503,10 @@ class Launcher:
             time.sleep(0.2)
 
     def vehicles_airborne(self) -> list[int]:
-        """Agents whose emulated vehicle is alive and, by the last line of its truth log, armed
-        and not landed (a vehicle whose log has no ``armed``/``landed`` field counts as down)."""
+        """Agents whose emulated vehicle is alive and, by the last line of its truth log, armed,
+        not landed and coming down by itself (LAND or RTL: an autopilot failsafe); a vehicle
+        hovering in HOLD waits for a pilot, not for the run, and a log without the fields counts
+        as down."""
         alive = {c.agent for c in self.children if c.role == "vehicle" and c.poll() is None}
         if any(c.role == "swarm" and c.poll() is None for c in self.children):
             alive = set(self.ids)
@@ -512,7 +515,8 @@ class Launcher:
             if agent not in alive:
                 continue
             last = _last_json_line(self.truth_path(agent))
-            if last is not None and last.get("armed") is True and last.get("landed") is False:
+            if (last is not None and last.get("armed") is True and last.get("landed") is False
+                    and last.get("mode") in LANDING_MODES):
                 out.append(agent)
         return out
 
