@@ -269,6 +269,12 @@ def test_pymavlink_modes_commands_params_failsafe(spawn) -> None:
         # PING answered
         m.mav.ping_send(123456, 7, 0, 0)
         assert pm_wait(m, lambda p: p.seq == 7 and p.target_system == 255, 2.0, "PING")
+        # offboard loss -> Hold: PX4's default without RC is Return (NAV_RCL_ACT = 2), a user
+        # who wants Hold sets COM_OBL_RC_ACT = 5 (tests/test_faults_offboard.py: the others)
+        five = struct.unpack("<f", struct.pack("<i", 5))[0]  # PX4: int32 bytes in the float
+        m.mav.param_set_send(m.target_system, 1, b"COM_OBL_RC_ACT", five, 6)
+        assert pm_wait(m, lambda p: p.param_id == "COM_OBL_RC_ACT" and struct.unpack(
+            "<i", struct.pack("<f", p.param_value))[0] == 5, 2.0, "PARAM_VALUE")
         # arm, take off, offboard with a velocity stream, then the stream stops
         assert pm_ack(m, 400, 1) == MAV.MAV_RESULT_ACCEPTED
         assert pm_ack(m, 22, *[math.nan] * 7) == MAV.MAV_RESULT_ACCEPTED
@@ -294,7 +300,7 @@ def test_pymavlink_modes_commands_params_failsafe(spawn) -> None:
         lp = pm_fresh(m, "LOCAL_POSITION_NED")
         assert abs(lp.vx - 0.5) < 0.1
         t_stop = time.monotonic()
-        assert pm_mode(m, "LOITER", 3.0) is not None  # COM_OF_LOSS_T 1 s -> Hold
+        assert pm_mode(m, "LOITER", 3.0) is not None  # COM_OF_LOSS_T 1 s -> COM_OBL_RC_ACT: Hold
         assert 0.9 < time.monotonic() - t_stop < 2.5
         lp = pm_wait(m, lambda lp: abs(lp.vx) < 0.05, 5.0, "LOCAL_POSITION_NED")
         assert lp is not None and lp.z < -2.3  # stopped and holding
