@@ -503,10 +503,10 @@ class Launcher:
             time.sleep(0.2)
 
     def vehicles_airborne(self) -> list[int]:
-        """Agents whose emulated vehicle is alive and, by the last line of its truth log, armed,
-        not landed and coming down by itself (LAND or RTL: an autopilot failsafe); a vehicle
-        hovering in HOLD waits for a pilot, not for the run, and a log without the fields counts
-        as down."""
+        """Agents whose emulated vehicle is alive and, by the last line of its truth log, armed
+        in LAND or RTL (an autopilot failsafe bringing it down, or landed with its auto-disarm
+        still due); a vehicle hovering in HOLD waits for a pilot, not for the run, and a log
+        without the fields counts as down."""
         alive = {c.agent for c in self.children if c.role == "vehicle" and c.poll() is None}
         if any(c.role == "swarm" and c.poll() is None for c in self.children):
             alive = set(self.ids)
@@ -515,8 +515,8 @@ class Launcher:
             if agent not in alive:
                 continue
             last = _last_json_line(self.truth_path(agent))
-            if (last is not None and last.get("armed") is True and last.get("landed") is False
-                    and last.get("mode") in LANDING_MODES):
+            if (last is not None and last.get("armed") is True
+                    and last.get("mode") in LANDING_MODES):  # coming down, or auto-disarm due
                 out.append(agent)
         return out
 
