@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim_bridge.endpoint import Endpoint
-from sim_bridge.transport import MAX_READS, UdpTransport
+from sim_bridge.transport import UdpTransport
 
 LOCAL_POSITION_NED = 32
 GLOBAL_POSITION_INT = 33
@@ -232,17 +232,10 @@ class FaultyTransport:
 
     def receive(self, endpoint: Endpoint, now_s: float) -> int:
         """Read the pending datagrams; drop, delay or hand them to ``endpoint``."""
-        sock, link, n = self.inner.sock, self.link, 0
+        link, n = self.link, 0
         now = time.monotonic()
         faulty = self._link_fault(now)
-        while n < MAX_READS:
-            try:
-                data, addr = sock.recvfrom(4096)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                endpoint.counters["recv_errors"] += 1
-                break
+        for data, addr in self.inner.datagrams(endpoint):
             n += 1
             if faulty and self._lost("rx_dropped"):
                 continue

@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import os
 import socket
-from typing import Protocol, runtime_checkable
+from collections.abc import Iterator
+from typing import Any, Protocol, runtime_checkable
 
 from sim_bridge.endpoint import (
     API_BIND_BASE,
@@ -89,17 +90,23 @@ class UdpTransport:
         """The socket's descriptor."""
         return self.sock.fileno()
 
-    def receive(self, endpoint: Endpoint, now_s: float) -> int:
-        """Read every pending datagram (at most MAX_READS) into ``endpoint``; returns them."""
-        sock, link, n = self.sock, self.link, 0
-        while n < MAX_READS:
+    def datagrams(self, endpoint: Endpoint) -> Iterator[tuple[bytes, Any]]:
+        """The pending datagrams (at most MAX_READS) with their senders; a socket error is
+        counted in ``endpoint.counters["recv_errors"]`` and ends the read."""
+        sock = self.sock
+        for _ in range(MAX_READS):
             try:
-                data, addr = sock.recvfrom(4096)
+                yield sock.recvfrom(4096)
             except (BlockingIOError, InterruptedError):
-                break
+                return
             except OSError:
                 endpoint.counters["recv_errors"] += 1
-                break
+                return
+
+    def receive(self, endpoint: Endpoint, now_s: float) -> int:
+        """Read every pending datagram (at most MAX_READS) into ``endpoint``; returns them."""
+        link, n = self.link, 0
+        for data, addr in self.datagrams(endpoint):
             n += 1
             endpoint.receive(link, data, addr, now_s)
         return n
