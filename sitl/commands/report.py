@@ -1,4 +1,5 @@
-"""`sim-bridge report DIR`: recompute report.json and redraw the plots from a run's logs."""
+"""`sim-bridge report DIR`: recompute report.json and redraw the plots from a run's logs;
+with ``--export mcap|csv``, write the logs for Foxglove or PlotJuggler instead (sitl.export)."""
 
 from __future__ import annotations
 
@@ -21,6 +22,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="mission file (default: DIR/mission.toml, the copy the run kept)",
     )  # fmt: skip
     p.add_argument("--no-plots", action="store_true", help="write report.json only")
+    p.add_argument(
+        "--export", default=None, metavar="mcap|csv",
+        help="write the flight logs (and truth logs) instead of the report: mcap = one MCAP file "
+             "for Foxglove (default DIR/flight.mcap), csv = a CSV set for PlotJuggler (default "
+             "folder DIR/csv/); report.json and the plots are left as they are (docs/logs.md)",
+    )  # fmt: skip
+    p.add_argument(
+        "--export-out", type=Path, default=None, metavar="PATH",
+        help="where --export writes: the .mcap file (or a folder to put flight.mcap in), or the "
+             "CSV folder",
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -29,6 +41,10 @@ def run(args: argparse.Namespace) -> int:
     from sitl.launcher import load_for_flight, make_report, summary_lines
 
     d: Path = args.run_dir
+    if args.export is not None:
+        return _export(args)
+    if args.export_out is not None:
+        raise UserError(f"--export-out {args.export_out}: needs --export mcap or --export csv")
     if not d.is_dir():
         raise UserError(f"{d}: not a directory; give the run directory of `sim-bridge fly`")
     mission_path = args.mission or d / "mission.toml"
@@ -76,3 +92,16 @@ def run(args: argparse.Namespace) -> int:
     for line in summary_lines(report, d, plots):
         print(line)
     return 0 if report["success"] else 1
+
+
+def _export(args: argparse.Namespace) -> int:
+    """``--export``: write the MCAP file or the CSV set, print what was written; exit 0."""
+    from sitl.export import export_run
+
+    res = export_run(args.run_dir, args.export, args.export_out, args.mission)
+    for note in res.notes:
+        print(f"note: {note}")
+    what = "messages" if str(args.export).strip().lower() == "mcap" else "rows"
+    print(f"export: {res.path} ({res.agents} agents, {res.truth_agents} truth logs, "
+          f"{res.messages} {what}, {res.seconds:.2f} s)")
+    return 0
