@@ -510,8 +510,11 @@ class ExportResult:
     notes: list[str]
 
 
+_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode  # one encoder, reused
+
+
 def _json_bytes(obj: Any) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+    return _ENCODE(obj).encode()
 
 
 def export_mcap(logs: RunLogs, out: Path) -> ExportResult:
