@@ -523,7 +523,12 @@ def export_mcap(logs: RunLogs, out: Path) -> ExportResult:
     since the UNIX epoch. Channels: :data:`AGENT_TOPICS` per agent, :data:`TRUTH_TOPICS` per
     agent with a truth log, :data:`LOG_TOPIC`; metadata ``run`` and each agent's ``start`` and
     ``summary`` lines; the mission file and report.json as attachments."""
-    from mcap.writer import CompressionType, Writer
+    try:
+        from mcap.writer import CompressionType, Writer
+    except ImportError:
+        raise UserError("--export mcap: the mcap package is not installed; install the project "
+                        "again (pip install -e .) or run: python3 -m pip install 'mcap>=1.6'"
+                        ) from None
 
     t_start = time.perf_counter()
     truths = _read_truths(logs)
