@@ -101,6 +101,11 @@ class FlyOptions:
     secure: bool = False  # --secure: mTLS + access control (keys made in DIR/keys if needed)
     keys_dir: Path | None = None  # the keys the companions get with --keys (set by fly)
     vehicle_args: dict[int, list[str]] = field(default_factory=dict)  # agent id -> extra args
+    # multi-host SITL (sitl.hosts, --hosts K): agent id -> network namespace its vehicle and
+    # companion run in (``ip netns exec NS``), and agent id -> the mission file its companion
+    # flies (the mission with that host's [transport]: client of the host's router)
+    netns: dict[int, str] = field(default_factory=dict)
+    agent_missions: dict[int, Path] = field(default_factory=dict)
 
 
 @dataclass
@@ -313,6 +318,12 @@ class Launcher:
         tmp.write_text(json.dumps(data, indent=2) + "\n")
         tmp.replace(self.out_dir / "pids.json")
 
+    def _in_netns(self, agent: int, cmd: list[str]) -> list[str]:
+        """``cmd`` run in agent ``agent``'s network namespace, if it has one (``ip netns exec``
+        execs in place: the PID is the command's own)."""
+        ns = self.opts.netns.get(agent)
+        return ["ip", "netns", "exec", ns, *cmd] if ns else cmd
+
     def _estimate_args(self) -> list[str]:
         return ["--estimate", self.estimate, "--seed", str(self.seed)]
 
@@ -356,13 +367,15 @@ class Launcher:
             if self.opts.vehicle_tick_hz is not None:
                 cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
             cmd += self.opts.vehicle_args.get(agent, [])
+            cmd = self._in_netns(agent, cmd)
             self._start("vehicle", agent, cmd, f"vehicle_{agent}.log", f"vehicle_{agent}.log")
 
     def start_companions(self) -> None:
         b = self.opts.instance_base
         for i, agent in enumerate(self.ids):
+            mission_path = self.opts.agent_missions.get(agent, self.opts.mission_path)
             cmd = [
-                self.opts.python, "-m", "companion", "run", str(self.opts.mission_path),
+                self.opts.python, "-m", "companion", "run", str(mission_path),
                 "--agent", str(agent), "--mavlink", f"udpin://127.0.0.1:{API_PORT_BASE + b + i}",
                 "--log", str(self.out_dir),
                 "--response", self.response, "--autopilot", self.autopilot,
@@ -371,6 +384,7 @@ class Launcher:
                 cmd += ["--zenoh-base-port", str(self.opts.zenoh_base_port)]
             if self.opts.keys_dir is not None:
                 cmd += ["--keys", str(self.opts.keys_dir)]
+            cmd = self._in_netns(agent, cmd)
             self._start(
                 "companion", agent, cmd, f"companion_{agent}.stdout", f"companion_{agent}.stderr"
             )
@@ -604,6 +618,9 @@ def check_options(mission: Any, opts: FlyOptions) -> None:
     if unknown:
         raise UserError(f"--vehicle-args: agent {unknown[0]} is not in the mission; use one of "
                         f"{[int(a.id) for a in mission.agents]}")
+    if opts.netns and opts.vehicles_in_one_process:
+        raise UserError("--hosts: needs one emulator process per vehicle (each host runs its "
+                        "own vehicles); drop --vehicles-in-one-process")
     if opts.vehicle_args and opts.vehicles_in_one_process:
         raise UserError("--vehicle-args: needs one emulator process per vehicle; add "
                         "--vehicle-per-process")

@@ -94,6 +94,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "repeatable), e.g. --vehicle-args '2=--link-loss 0.2 --link-fault-at usr1'; needs one "
         "emulator process per vehicle",
     )  # fmt: skip
+    p.add_argument(
+        "--hosts", type=int, default=1, metavar="K",
+        help="rehearse a multi-computer deployment: K hosts as Linux network namespaces (needs "
+        "root), one `companion router` each (routers connected to each other), the agents split "
+        "across them, companions in Zenoh client mode under their host's router; default 1: "
+        "one host, peer mesh on loopback",
+    )  # fmt: skip
+    p.add_argument(
+        "--kill-router-at", nargs=2, default=None, metavar=("S", "HOST"),
+        help="fault, with --hosts: SIGKILL the router of HOST (1..K) S seconds after every "
+        "agent reached FORMATION",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no live progress table")
     p.add_argument("--no-plots", action="store_true", help="write report.json only")
     p.set_defaults(func=run)
@@ -116,6 +128,20 @@ def parse_vehicle_args(items: list[str]) -> dict[int, list[str]]:
                             "'2=--link-loss 0.2'")
         out.setdefault(agent, []).extend(words)
     return out
+
+
+def parse_kill_router(item: list[str] | None) -> tuple[float | None, int | None]:
+    """``--kill-router-at S HOST`` -> (S seconds, host), or (None, None) without it."""
+    if item is None:
+        return None, None
+    try:
+        at, host = float(item[0]), int(item[1])
+    except ValueError:
+        at, host = -1.0, 0
+    if not at >= 0 or host < 1:
+        raise UserError(f"--kill-router-at {' '.join(item)}: give S HOST, S >= 0 seconds after "
+                        "the formation started and HOST 1..K, e.g. --kill-router-at 5 1")
+    return at, host
 
 
 def run(args: argparse.Namespace) -> int:
@@ -149,8 +175,22 @@ def run(args: argparse.Namespace) -> int:
         secure=args.secure,
         vehicle_args=vehicle_args,
     )
-    result = fly(opts, echo=lambda s: print(s, flush=True))
+    kill_at, kill_host = parse_kill_router(args.kill_router_at)
+    if args.hosts != 1 or kill_host is not None:
+        from sitl.hosts import HostsOptions, fly_hosts, host_lines
+
+        if kill_host is not None and args.hosts < 2:
+            raise UserError("--kill-router-at: needs --hosts K with K >= 2 (routers exist only "
+                            "then)")
+        hopts = HostsOptions(args.hosts, kill_at, kill_host)
+        result = fly_hosts(opts, hopts, echo=lambda s: print(s, flush=True))
+        extra_lines = host_lines(result.report)
+    else:
+        result = fly(opts, echo=lambda s: print(s, flush=True))
+        extra_lines = []
     for line in summary_lines(result.report, result.out_dir, result.plots):
+        print(line, flush=True)
+    for line in extra_lines:
         print(line, flush=True)
     if result.exit_code != 0:
         print(f"sim-bridge fly: {result.reason}", file=sys.stderr, flush=True)
