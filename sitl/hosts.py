@@ -359,8 +359,12 @@ class RouterKiller(threading.Thread):
                 data = f.read()
                 cut = data.rfind(b"\n") + 1
                 offsets[agent] = offsets.get(agent, 0) + cut
-                if b'"phase": "FORMATION"' in data[:cut]:
-                    seen.add(agent)
+                for raw in data[:cut].splitlines():
+                    with contextlib.suppress(ValueError):
+                        rec = json.loads(raw)
+                        if isinstance(rec, dict) and rec.get("phase") == "FORMATION":
+                            seen.add(agent)
+                            break
 
     def run(self) -> None:
         offsets: dict[int, int] = {}
