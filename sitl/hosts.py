@@ -59,7 +59,14 @@ ROUTER_PORT = 7447  # each router listens on its host address, port private to t
 ROUTER_READY_TIMEOUT_S = 30.0  # bound on the routers' start and their mesh forming
 IP_TIMEOUT_S = 10.0  # bound on one `ip` command
 MAX_HOSTS = 32
-_NS_RE = re.compile(rf"^{NS_PREFIX}(\d+)(?:h\d+|br)$")
+#: the report fields a --hosts flight adds (``sim-bridge report DIR`` keeps them when it rebuilds)
+HOST_REPORT_KEYS = (
+    "hosts", "host_namespaces", "routers", "namespaces_removed", "router_kill",
+    "neighbour_age_ms_within_host_p50", "neighbour_age_ms_within_host_p99",
+    "neighbour_age_samples_within_host", "neighbour_age_ms_across_routers_p50",
+    "neighbour_age_ms_across_routers_p99", "neighbour_age_samples_across_routers",
+)
+_NS_RE = re.compile(rf"^{NS_PREFIX}(\d+)[a-z]?(?:h\d+|br)$")
 
 
 @dataclass

@@ -34,6 +34,8 @@ def run(args: argparse.Namespace) -> int:
     mission_path = args.mission or d / "mission.toml"
     if not mission_path.is_file():
         raise UserError(f"{mission_path}: file not found; pass --mission MISSION")
+    from sitl.hosts import HOST_REPORT_KEYS
+
     mission, geometry = load_for_flight(mission_path)
     old: dict = {}
     if (d / "report.json").is_file():
@@ -65,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
             "instance_base",
             "zenoh_base_port",
             "vehicles_in_one_process",
+            *HOST_REPORT_KEYS,  # a --hosts flight (sitl.hosts)
         )
         if k in old
     }
