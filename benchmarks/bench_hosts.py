@@ -8,8 +8,8 @@ age of the latest sample of each peer at each control step of the formation phas
 over agents) of peers on the same host (one router) and on another host (two routers), the
 control rate and the load average before and after the flight. Needs root.
 
-Missions with 8 agents or more fly their emulators at a 100 Hz tick (``--vehicle-tick-hz``,
-as the launcher's automatic one-process mode does), one process per vehicle.
+The vehicle mode is the launcher's automatic one: one emulator process per vehicle below 8
+agents, else one ``sim-bridge swarm`` process per host at a 100 Hz tick.
 
 Run:  sudo python3 benchmarks/bench_hosts.py [--hosts 3] [--missions configs/a.toml,...]
       [--json OUT.json]
@@ -38,8 +38,6 @@ def fly_once(mission: Path, hosts: int, out: Path, instance_base: int) -> dict:
     cmd = [sys.executable, "-m", "sim_bridge", "fly", str(mission), "--hosts", str(hosts),
            "--instance-base", str(instance_base), "--out", str(out), "--no-progress",
            "--no-plots"]  # fmt: skip
-    if n >= 8:
-        cmd += ["--vehicle-tick-hz", "100"]
     env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
     load0 = os.getloadavg()
     t0 = time.monotonic()
@@ -63,9 +61,12 @@ def main() -> int:
     ap.add_argument("--instance-base", type=int, default=12,
                     help="emulator instance of the first agent (ports private to the hosts)")
     ap.add_argument("--json", type=Path, default=None, help="write the rows here")
+    ap.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                    help="keep the run directories in DIR (default: a temporary folder)")
     args = ap.parse_args()
     rows = []
-    with tempfile.TemporaryDirectory(prefix="bench_hosts_") as tmp:
+    with tempfile.TemporaryDirectory(prefix="bench_hosts_") as tmp_dir:
+        tmp = args.keep or tmp_dir
         for k, m in enumerate(args.missions.split(",")):
             mission = (ROOT / m) if not Path(m).is_absolute() else Path(m)
             row = fly_once(mission, args.hosts, Path(tmp) / f"run{k}", args.instance_base)

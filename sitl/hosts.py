@@ -8,8 +8,9 @@ namespaces, so no traffic leaves them. On each host runs
 
 - one ``companion router --listen tcp/10.77.0.k:7447 --connect <every other host's router>``
   (the ground station of that computer; the routers form a full mesh),
-- the vehicles and companions of the agents given to it (contiguous blocks of the mission's
-  agents, :func:`split_agents`); each companion flies a copy of the mission whose
+- the vehicles (one emulator process each, or from 8 agents one ``sim-bridge swarm`` per host)
+  and companions of the agents given to it (contiguous blocks of the mission's agents,
+  :func:`split_agents`); each companion flies a copy of the mission whose
   ``[transport]`` is ``mode = "client"`` under its host's router only (:func:`host_mission_text`),
   and talks MAVLink to its vehicle over the host's own loopback, as on a companion computer.
 
@@ -47,6 +48,7 @@ from sitl.launcher import (
     FlyOptions,
     FlyResult,
     _die_with_parent,
+    check_options,
     child_env,
     default_out_dir,
     fly,
@@ -56,7 +58,7 @@ from sitl.launcher import (
 NS_PREFIX = "fxn"  # every namespace and link this module creates starts with it
 SUBNET = "10.77.0"  # host k (1-based) is 10.77.0.k/24; only inside the namespaces
 ROUTER_PORT = 7447  # each router listens on its host address, port private to the namespace
-ROUTER_READY_TIMEOUT_S = 30.0  # bound on the routers' start and their mesh forming
+ROUTER_READY_TIMEOUT_S = 60.0  # bound on the routers' start (imports under load) and meshing
 IP_TIMEOUT_S = 10.0  # bound on one `ip` command
 MAX_HOSTS = 32
 #: the report fields a --hosts flight adds (``sim-bridge report DIR`` keeps them when it rebuilds)
@@ -154,9 +156,6 @@ def check_hosts(mission: Any, opts: FlyOptions, hopts: HostsOptions) -> None:
             "every agent under its own identity, so per-agent access control cannot hold; "
             'drop --secure / [transport] security = "tls" to rehearse with routers'
         )
-    if opts.vehicles_in_one_process:
-        raise UserError("--hosts: each host runs its own vehicles, one emulator process each; "
-                        "drop --vehicles-in-one-process")
     if hopts.kill_router_host is not None and not 1 <= hopts.kill_router_host <= hopts.hosts:
         raise UserError(f"--kill-router-at: host {hopts.kill_router_host} is not one of "
                         f"1..{hopts.hosts}")
@@ -478,9 +477,8 @@ def fly_hosts(opts: FlyOptions, hopts: HostsOptions,
     """Fly ``opts.mission_path`` across ``hopts.hosts`` namespaced hosts (one router each);
     always writes report.json; never leaves a process or a namespace behind."""
     mission, _ = load_for_flight(opts.mission_path)
-    if opts.vehicles_in_one_process is None:
-        opts.vehicles_in_one_process = False
     check_hosts(mission, opts, hopts)
+    check_options(mission, opts)  # the launcher's own checks, before anything is built
     ids = [int(a.id) for a in mission.agents]
     host_of = split_agents(ids, hopts.hosts)
     out_dir = opts.out_dir or default_out_dir(mission.mission.name)

@@ -120,6 +120,7 @@ class Child:
     started_t: float = field(default_factory=time.time)
     exit_code: int | None = None
     stopped_by_launcher: bool = False
+    log_name: str = ""  # its output file in the run directory
 
     @property
     def pid(self) -> int:
@@ -190,7 +191,7 @@ def vehicle_homes(mission: Any) -> list[tuple[float, float, float]]:
 #: would otherwise be built from the first flight's lines)
 RUN_FILE_PATTERNS = (
     "agent_*.jsonl", "truth_*.jsonl", "companion_*.stdout", "companion_*.stderr",
-    "vehicle_*.log", "vehicles.log", "report.json", "pids.json", "pids.json.tmp",
+    "vehicle_*.log", "vehicles.log", "vehicles_*.log", "report.json", "pids.json", "pids.json.tmp",
     "trajectories.png", "distance_errors.png", "volumes.png", "margin.png",
 )
 
@@ -290,7 +291,7 @@ class Launcher:
                 start_new_session=True,
                 preexec_fn=_die_with_parent,  # single-threaded launcher
             )
-            child = Child(role, agent, cmd, proc, [fo] if fe is fo else [fo, fe])
+            child = Child(role, agent, cmd, proc, [fo] if fe is fo else [fo, fe], log_name=out)
             self.children.append(child)
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
@@ -342,18 +343,28 @@ class Launcher:
         py = [self.opts.python, "-m", "sim_bridge"]
         b = self.opts.instance_base
         if self.opts.vehicles_in_one_process:
-            cmd = [
-                *py, "swarm", "--instance-base", str(b), "--count", str(len(self.ids)),
-                "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
-                "--timing", self.timing,
-                "--homes", ";".join(f"{la:.9f},{lo:.9f},{al:.3f}" for la, lo, al in homes),
-                *self._estimate_args(), *self._failsafe_args(),
-                "--truth-log", ";".join(str(self.truth_path(a)) for a in self.ids),
-            ]  # fmt: skip
-            if self.opts.vehicle_tick_hz is not None:
-                cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
-            child = self._start("swarm", None, cmd, "vehicles.log", "vehicles.log")
-            boost_priority(child.pid, SWARM_NICE)
+            # one swarm process for every vehicle, or one per host (--hosts: contiguous blocks
+            # of agents, each in its host's namespace; logs vehicles_<k>.log)
+            groups: dict[str, list[int]] = {}
+            for i, agent in enumerate(self.ids):
+                groups.setdefault(self.opts.netns.get(agent, ""), []).append(i)
+            for k, idx in enumerate(groups.values()):
+                if idx != list(range(idx[0], idx[0] + len(idx))):
+                    raise ValueError(f"agents {idx} of one namespace are not contiguous")
+                cmd = [
+                    *py, "swarm", "--instance-base", str(b + idx[0]), "--count", str(len(idx)),
+                    "--autopilot", self.autopilot, "--response", self.response,
+                    "--gcs-port", "0", "--timing", self.timing,
+                    "--homes", ";".join(f"{la:.9f},{lo:.9f},{al:.3f}"
+                                        for la, lo, al in (homes[i] for i in idx)),
+                    *self._estimate_args(), *self._failsafe_args(),
+                    "--truth-log", ";".join(str(self.truth_path(self.ids[i])) for i in idx),
+                ]  # fmt: skip
+                if self.opts.vehicle_tick_hz is not None:
+                    cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
+                log = "vehicles.log" if len(groups) == 1 else f"vehicles_{k + 1}.log"
+                child = self._start("swarm", None, self._in_netns(self.ids[idx[0]], cmd), log, log)
+                boost_priority(child.pid, SWARM_NICE)
             return
         for i, (agent, (lat, lon, alt)) in enumerate(zip(self.ids, homes, strict=True)):
             cmd = [
@@ -405,11 +416,7 @@ class Launcher:
                         f"{c.role} of agent {c.agent} could not start (exit {c.exit_code}): "
                         f"{self.stderr_tail(c) or 'no output'}"
                     )
-            logs = (
-                ["vehicles.log"]
-                if self.opts.vehicles_in_one_process
-                else [f"vehicle_{c.agent}.log" for c in vehicles]
-            )
+            logs = [c.log_name for c in vehicles]
             ready = 0
             for name in logs:
                 with contextlib.suppress(OSError):
@@ -451,7 +458,7 @@ class Launcher:
         name = (
             f"companion_{child.agent}.stderr"
             if child.role == "companion"
-            else (f"vehicle_{child.agent}.log" if child.role == "vehicle" else "vehicles.log")
+            else (child.log_name or "vehicles.log")
         )
         try:
             lines = (self.out_dir / name).read_text(errors="replace").strip().splitlines()
@@ -618,9 +625,6 @@ def check_options(mission: Any, opts: FlyOptions) -> None:
     if unknown:
         raise UserError(f"--vehicle-args: agent {unknown[0]} is not in the mission; use one of "
                         f"{[int(a.id) for a in mission.agents]}")
-    if opts.netns and opts.vehicles_in_one_process:
-        raise UserError("--hosts: needs one emulator process per vehicle (each host runs its "
-                        "own vehicles); drop --vehicles-in-one-process")
     if opts.vehicle_args and opts.vehicles_in_one_process:
         raise UserError("--vehicle-args: needs one emulator process per vehicle; add "
                         "--vehicle-per-process")
