@@ -166,3 +166,46 @@ def test_router_killed_mid_flight_everyone_lands_without_collision(tmp_path: Pat
     assert all(a["last_phase"] == "LANDED" for a in report["per_agent"].values())
     assert res.returncode == 1 and report["success"] is False  # the mission was not completed
     _assert_nothing_left(out, report)
+
+
+def test_one_swarm_process_per_host(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import sitl.launcher as launcher
+
+    mission = load_mission(REPO_ROOT / "configs" / "pyramid10.toml")
+    host_of = split_agents([int(a.id) for a in mission.agents], 3)
+    opts = launcher.FlyOptions(mission_path=PAPER, instance_base=12, vehicles_in_one_process=True,
+                               netns={a: f"fxnX{h}" for a, h in host_of.items()})  # fmt: skip
+    run = launcher.Launcher(mission, opts, tmp_path)
+    started: list[tuple[str, list[str], str]] = []
+    monkeypatch.setattr(run, "_start", lambda role, agent, cmd, out, err: started.append(
+        (role, cmd, out)) or type("C", (), {"pid": 0})())
+    monkeypatch.setattr(launcher, "boost_priority", lambda pid, nice: None)
+    run.start_vehicles()
+    assert [(role, out) for role, _, out in started] == [
+        ("swarm", "vehicles_1.log"), ("swarm", "vehicles_2.log"), ("swarm", "vehicles_3.log")]
+    for (_, cmd, _), ns, base, agents in zip(
+            started, ("fxnX1", "fxnX2", "fxnX3"), (12, 16, 19), ([1, 2, 3, 4], [5, 6, 7],
+                                                                [8, 9, 10]), strict=True):
+        assert cmd[:4] == ["ip", "netns", "exec", ns]
+        assert cmd[cmd.index("--instance-base") + 1] == str(base)
+        assert cmd[cmd.index("--count") + 1] == str(len(agents))
+        truth = cmd[cmd.index("--truth-log") + 1].split(";")
+        assert [Path(t).name for t in truth] == [f"truth_{a}.jsonl" for a in agents]
+        assert len(cmd[cmd.index("--homes") + 1].split(";")) == len(agents)
+
+
+def test_one_host_keeps_one_swarm_process(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import sitl.launcher as launcher
+
+    mission = load_mission(REPO_ROOT / "configs" / "pyramid10.toml")
+    opts = launcher.FlyOptions(mission_path=PAPER, instance_base=3, vehicles_in_one_process=True)
+    run = launcher.Launcher(mission, opts, tmp_path)
+    started: list[tuple[list[str], str]] = []
+    monkeypatch.setattr(run, "_start", lambda role, agent, cmd, out, err: started.append(
+        (cmd, out)) or type("C", (), {"pid": 0})())
+    monkeypatch.setattr(launcher, "boost_priority", lambda pid, nice: None)
+    run.start_vehicles()
+    assert len(started) == 1
+    cmd, out = started[0]
+    assert out == "vehicles.log" and cmd[1:3] == ["-m", "sim_bridge"]
+    assert cmd[cmd.index("--instance-base") + 1] == "3" and cmd[cmd.index("--count") + 1] == "10"
