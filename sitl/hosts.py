@@ -50,6 +50,7 @@ from sitl.launcher import (
     _die_with_parent,
     check_options,
     child_env,
+    clear_previous_run,
     default_out_dir,
     fly,
     load_for_flight,
@@ -486,6 +487,10 @@ def fly_hosts(opts: FlyOptions, hopts: HostsOptions,
     opts.out_dir = out_dir
     for old in out_dir.glob("router_*.log"):
         old.unlink()
+    # a previous flight's logs go now, not in fly(): the router killer must not read them
+    cleared = clear_previous_run(out_dir)
+    if cleared:
+        echo(f"{out_dir}: removed {cleared} file(s) of a previous flight (logs, report, plots)")
     remove_stale_namespaces(echo)
     text = Path(opts.mission_path).read_text()
     for h in range(1, hopts.hosts + 1):
