@@ -34,7 +34,6 @@ import re
 import shutil
 import signal
 import subprocess
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -346,48 +345,46 @@ def wait_routers_meshed(routers: list[Router], timeout_s: float) -> str | None:
         time.sleep(0.2)
 
 
-class RouterKiller(threading.Thread):
+class RouterKiller:
     """Fault injection: SIGKILL the router of one host ``at_s`` seconds after every agent's
-    flight log shows FORMATION (by PID; the companions are not told)."""
+    flight log shows FORMATION (by PID; the companions are not told). :meth:`poll` is called at
+    every tick of the launcher (``FlyOptions.on_tick``), on its thread."""
 
     def __init__(self, router: Router, at_s: float, out_dir: Path, ids: list[int]) -> None:
-        super().__init__(name="router-killer", daemon=True)
         self.router, self.at_s, self.out_dir, self.ids = router, at_s, out_dir, ids
-        self.stop_event = threading.Event()
         self.formation_t: float | None = None
+        self._offsets: dict[int, int] = {}
+        self._seen: set[int] = set()
 
-    def _in_formation(self, offsets: dict[int, int], seen: set[int]) -> None:
+    def _read_formation(self) -> None:
         for agent in self.ids:
-            if agent in seen:
+            if agent in self._seen:
                 continue
             path = self.out_dir / f"agent_{agent}.jsonl"
             with contextlib.suppress(OSError), open(path, "rb") as f:
-                f.seek(offsets.get(agent, 0))
+                f.seek(self._offsets.get(agent, 0))
                 data = f.read()
                 cut = data.rfind(b"\n") + 1
-                offsets[agent] = offsets.get(agent, 0) + cut
+                self._offsets[agent] = self._offsets.get(agent, 0) + cut
                 for raw in data[:cut].splitlines():
                     with contextlib.suppress(ValueError):
                         rec = json.loads(raw)
                         if isinstance(rec, dict) and rec.get("phase") == "FORMATION":
-                            seen.add(agent)
+                            self._seen.add(agent)
                             break
 
-    def run(self) -> None:
-        offsets: dict[int, int] = {}
-        seen: set[int] = set()
-        while not self.stop_event.is_set():
-            if self.formation_t is None:
-                self._in_formation(offsets, seen)
-                if len(seen) == len(self.ids):
-                    self.formation_t = time.time()
-            elif time.time() >= self.formation_t + self.at_s:
-                if self.router.proc.poll() is None:
-                    with contextlib.suppress(ProcessLookupError):
-                        self.router.proc.kill()
-                    self.router.killed_t = time.time()
-                return
-            self.stop_event.wait(0.1)
+    def poll(self) -> None:
+        """One non-blocking step: note the formation start, kill the router when it is due."""
+        if self.router.killed_t is not None:
+            return
+        if self.formation_t is None:
+            self._read_formation()
+            if len(self._seen) == len(self.ids):
+                self.formation_t = time.time()
+        elif time.time() >= self.formation_t + self.at_s and self.router.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                self.router.proc.kill()
+            self.router.killed_t = time.time()
 
 
 # --------------------------------------------------------------------------------------------
@@ -526,15 +523,12 @@ def fly_hosts(opts: FlyOptions, hopts: HostsOptions,
             if hopts.kill_router_host is not None and hopts.kill_router_at_s is not None:
                 killer = RouterKiller(routers[hopts.kill_router_host - 1],
                                       hopts.kill_router_at_s, out_dir, ids)  # fmt: skip
-                killer.start()
+                opts.on_tick = killer.poll
             signal.signal(signal.SIGTERM, old)
             result = fly(opts, echo=echo)
     finally:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         try:
-            if killer is not None:
-                killer.stop_event.set()
-                killer.join(timeout=2.0)
             codes = {r.host: r.stop() for r in routers}
             removed = net.remove()
         finally:

@@ -106,6 +106,9 @@ class FlyOptions:
     # flies (the mission with that host's [transport]: client of the host's router)
     netns: dict[int, str] = field(default_factory=dict)
     agent_missions: dict[int, Path] = field(default_factory=dict)
+    # called on the launcher's thread at every progress tick of the flight (sitl.hosts' router
+    # fault), never between a fork and an exec
+    on_tick: Callable[[], None] | None = None
 
 
 @dataclass
@@ -745,6 +748,8 @@ def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
             live.start()
 
         def tick() -> None:
+            if opts.on_tick is not None:
+                opts.on_tick()
             if live is not None:
                 live.update(progress.render(time.monotonic() - t0, title))
             elif opts.progress == "lines":

@@ -152,7 +152,9 @@ def test_paper_mission_flies_across_three_hosts(tmp_path: Path) -> None:
 def test_router_killed_mid_flight_everyone_lands_without_collision(tmp_path: Path) -> None:
     res, report, out = _fly(tmp_path, "--kill-router-at", "2", "1")
     kill = report["router_kill"]
-    assert kill["killed"] is True, res.stdout[-2000:]
+    why = (f"{res.stdout[-1500:]}\nload {os.getloadavg()}; last phases "
+           f"{ {a: v['last_phase'] for a, v in report['per_agent'].items()} }")
+    assert kill["killed"] is True, why
     assert report["routers"]["1"]["exit_code"] == -9
     lost = kill["lost_detected"]
     # the agents of host 1 lost every other agent (their only router is gone)...
@@ -160,10 +162,10 @@ def test_router_killed_mid_flight_everyone_lands_without_collision(tmp_path: Pat
     # ...the others lost the agents of host 1, and still heard each other across routers 2-3
     assert 1 in lost["3"] and 2 in lost["3"] and 4 not in lost["3"]
     assert 1 in lost["4"] and 2 in lost["4"] and 3 not in lost["4"]
-    assert report["collision"] is False and report["min_margin_m"] > 0
+    assert report["collision"] is False and report["min_margin_m"] > 0, why
     assert report["margin_source"] == "truth"
-    assert report["landed_disarmed"] is True
-    assert all(a["last_phase"] == "LANDED" for a in report["per_agent"].values())
+    assert report["landed_disarmed"] is True, why
+    assert all(a["last_phase"] == "LANDED" for a in report["per_agent"].values()), why
     assert res.returncode == 1 and report["success"] is False  # the mission was not completed
     _assert_nothing_left(out, report)
 
