@@ -307,9 +307,9 @@ class Router:
         return len(seen)
 
 
-def start_routers(net: HostNet, out_dir: Path, python: str) -> list[Router]:
-    """One router per host, listening on its host address and connected to every other."""
-    routers = []
+def start_routers(net: HostNet, out_dir: Path, python: str, routers: list[Router]) -> None:
+    """One router per host, listening on its host address and connected to every other;
+    each is appended to ``routers`` as soon as it runs (so a failure half-way stops those)."""
     for h in range(1, net.hosts + 1):
         cmd = ["ip", "netns", "exec", net.ns(h), python, "-m", "companion", "router",
                "--listen", router_endpoint(h)]  # fmt: skip
@@ -325,7 +325,6 @@ def start_routers(net: HostNet, out_dir: Path, python: str) -> list[Router]:
         finally:
             fo.close()
         routers.append(Router(h, proc, log))
-    return routers
 
 
 def wait_routers_meshed(routers: list[Router], timeout_s: float) -> str | None:
@@ -501,6 +500,7 @@ def fly_hosts(opts: FlyOptions, hopts: HostsOptions,
     killer: RouterKiller | None = None
     result: FlyResult | None = None
     setup_error: str | None = None
+    interrupted = False
 
     def on_signal(signum: int, _frame: Any) -> None:
         raise KeyboardInterrupt(signal.Signals(signum).name)
@@ -516,7 +516,7 @@ def fly_hosts(opts: FlyOptions, hopts: HostsOptions,
                 f"{net.ns(h)} {host_address(h)} agents "
                 + ",".join(str(a) for a in ids if host_of[a] == h)
                 for h in range(1, hopts.hosts + 1)))  # fmt: skip
-            routers = start_routers(net, out_dir, opts.python)
+            start_routers(net, out_dir, opts.python, routers)
             setup_error = wait_routers_meshed(routers, ROUTER_READY_TIMEOUT_S)
         if setup_error is None:
             echo(f"routers meshed: {', '.join(router_endpoint(r.host) for r in routers)}")
@@ -526,6 +526,9 @@ def fly_hosts(opts: FlyOptions, hopts: HostsOptions,
                 opts.on_tick = killer.poll
             signal.signal(signal.SIGTERM, old)
             result = fly(opts, echo=echo)
+    except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM while the hosts were being built
+        interrupted = True
+        setup_error = f"interrupted by {exc.args[0] if exc.args else 'SIGINT'} before the flight"
     finally:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         try:
@@ -540,7 +543,7 @@ def fly_hosts(opts: FlyOptions, hopts: HostsOptions,
         report, _ = make_report(out_dir, mission, geometry, opts.autopilot or
                                 mission.vehicle.autopilot, None, setup_error, plots=False,
                                 extra={"out_dir": str(out_dir), "launcher_reason": setup_error})
-        result = FlyResult(1, str(setup_error), out_dir, report, [])
+        result = FlyResult(130 if interrupted else 1, str(setup_error), out_dir, report, [])
     report = result.report
     report["hosts"] = {str(a): h for a, h in host_of.items()}
     report["host_namespaces"] = {str(h): net.ns(h) for h in range(1, hopts.hosts + 1)}
