@@ -101,6 +101,14 @@ class FlyOptions:
     secure: bool = False  # --secure: mTLS + access control (keys made in DIR/keys if needed)
     keys_dir: Path | None = None  # the keys the companions get with --keys (set by fly)
     vehicle_args: dict[int, list[str]] = field(default_factory=dict)  # agent id -> extra args
+    # multi-host SITL (sitl.hosts, --hosts K): agent id -> network namespace its vehicle and
+    # companion run in (``ip netns exec NS``), and agent id -> the mission file its companion
+    # flies (the mission with that host's [transport]: client of the host's router)
+    netns: dict[int, str] = field(default_factory=dict)
+    agent_missions: dict[int, Path] = field(default_factory=dict)
+    # called on the launcher's thread at every progress tick of the flight (sitl.hosts' router
+    # fault), never between a fork and an exec
+    on_tick: Callable[[], None] | None = None
 
 
 @dataclass
@@ -115,6 +123,7 @@ class Child:
     started_t: float = field(default_factory=time.time)
     exit_code: int | None = None
     stopped_by_launcher: bool = False
+    log_name: str = ""  # its output file in the run directory
 
     @property
     def pid(self) -> int:
@@ -185,7 +194,7 @@ def vehicle_homes(mission: Any) -> list[tuple[float, float, float]]:
 #: would otherwise be built from the first flight's lines)
 RUN_FILE_PATTERNS = (
     "agent_*.jsonl", "truth_*.jsonl", "companion_*.stdout", "companion_*.stderr",
-    "vehicle_*.log", "vehicles.log", "report.json", "pids.json", "pids.json.tmp",
+    "vehicle_*.log", "vehicles.log", "vehicles_*.log", "report.json", "pids.json", "pids.json.tmp",
     "trajectories.png", "distance_errors.png", "volumes.png", "margin.png",
 )
 
@@ -285,7 +294,7 @@ class Launcher:
                 start_new_session=True,
                 preexec_fn=_die_with_parent,  # single-threaded launcher
             )
-            child = Child(role, agent, cmd, proc, [fo] if fe is fo else [fo, fe])
+            child = Child(role, agent, cmd, proc, [fo] if fe is fo else [fo, fe], log_name=out)
             self.children.append(child)
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
@@ -313,6 +322,12 @@ class Launcher:
         tmp.write_text(json.dumps(data, indent=2) + "\n")
         tmp.replace(self.out_dir / "pids.json")
 
+    def _in_netns(self, agent: int, cmd: list[str]) -> list[str]:
+        """``cmd`` run in agent ``agent``'s network namespace, if it has one (``ip netns exec``
+        execs in place: the PID is the command's own)."""
+        ns = self.opts.netns.get(agent)
+        return ["ip", "netns", "exec", ns, *cmd] if ns else cmd
+
     def _estimate_args(self) -> list[str]:
         return ["--estimate", self.estimate, "--seed", str(self.seed)]
 
@@ -331,18 +346,28 @@ class Launcher:
         py = [self.opts.python, "-m", "sim_bridge"]
         b = self.opts.instance_base
         if self.opts.vehicles_in_one_process:
-            cmd = [
-                *py, "swarm", "--instance-base", str(b), "--count", str(len(self.ids)),
-                "--autopilot", self.autopilot, "--response", self.response, "--gcs-port", "0",
-                "--timing", self.timing,
-                "--homes", ";".join(f"{la:.9f},{lo:.9f},{al:.3f}" for la, lo, al in homes),
-                *self._estimate_args(), *self._failsafe_args(),
-                "--truth-log", ";".join(str(self.truth_path(a)) for a in self.ids),
-            ]  # fmt: skip
-            if self.opts.vehicle_tick_hz is not None:
-                cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
-            child = self._start("swarm", None, cmd, "vehicles.log", "vehicles.log")
-            boost_priority(child.pid, SWARM_NICE)
+            # one swarm process for every vehicle, or one per host (--hosts: contiguous blocks
+            # of agents, each in its host's namespace; logs vehicles_<k>.log)
+            groups: dict[str, list[int]] = {}
+            for i, agent in enumerate(self.ids):
+                groups.setdefault(self.opts.netns.get(agent, ""), []).append(i)
+            for k, idx in enumerate(groups.values()):
+                if idx != list(range(idx[0], idx[0] + len(idx))):
+                    raise ValueError(f"agents {idx} of one namespace are not contiguous")
+                cmd = [
+                    *py, "swarm", "--instance-base", str(b + idx[0]), "--count", str(len(idx)),
+                    "--autopilot", self.autopilot, "--response", self.response,
+                    "--gcs-port", "0", "--timing", self.timing,
+                    "--homes", ";".join(f"{la:.9f},{lo:.9f},{al:.3f}"
+                                        for la, lo, al in (homes[i] for i in idx)),
+                    *self._estimate_args(), *self._failsafe_args(),
+                    "--truth-log", ";".join(str(self.truth_path(self.ids[i])) for i in idx),
+                ]  # fmt: skip
+                if self.opts.vehicle_tick_hz is not None:
+                    cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
+                log = "vehicles.log" if len(groups) == 1 else f"vehicles_{k + 1}.log"
+                child = self._start("swarm", None, self._in_netns(self.ids[idx[0]], cmd), log, log)
+                boost_priority(child.pid, SWARM_NICE)
             return
         for i, (agent, (lat, lon, alt)) in enumerate(zip(self.ids, homes, strict=True)):
             cmd = [
@@ -356,13 +381,15 @@ class Launcher:
             if self.opts.vehicle_tick_hz is not None:
                 cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
             cmd += self.opts.vehicle_args.get(agent, [])
+            cmd = self._in_netns(agent, cmd)
             self._start("vehicle", agent, cmd, f"vehicle_{agent}.log", f"vehicle_{agent}.log")
 
     def start_companions(self) -> None:
         b = self.opts.instance_base
         for i, agent in enumerate(self.ids):
+            mission_path = self.opts.agent_missions.get(agent, self.opts.mission_path)
             cmd = [
-                self.opts.python, "-m", "companion", "run", str(self.opts.mission_path),
+                self.opts.python, "-m", "companion", "run", str(mission_path),
                 "--agent", str(agent), "--mavlink", f"udpin://127.0.0.1:{API_PORT_BASE + b + i}",
                 "--log", str(self.out_dir),
                 "--response", self.response, "--autopilot", self.autopilot,
@@ -371,6 +398,7 @@ class Launcher:
                 cmd += ["--zenoh-base-port", str(self.opts.zenoh_base_port)]
             if self.opts.keys_dir is not None:
                 cmd += ["--keys", str(self.opts.keys_dir)]
+            cmd = self._in_netns(agent, cmd)
             self._start(
                 "companion", agent, cmd, f"companion_{agent}.stdout", f"companion_{agent}.stderr"
             )
@@ -391,11 +419,7 @@ class Launcher:
                         f"{c.role} of agent {c.agent} could not start (exit {c.exit_code}): "
                         f"{self.stderr_tail(c) or 'no output'}"
                     )
-            logs = (
-                ["vehicles.log"]
-                if self.opts.vehicles_in_one_process
-                else [f"vehicle_{c.agent}.log" for c in vehicles]
-            )
+            logs = [c.log_name for c in vehicles]
             ready = 0
             for name in logs:
                 with contextlib.suppress(OSError):
@@ -437,7 +461,7 @@ class Launcher:
         name = (
             f"companion_{child.agent}.stderr"
             if child.role == "companion"
-            else (f"vehicle_{child.agent}.log" if child.role == "vehicle" else "vehicles.log")
+            else (child.log_name or "vehicles.log")
         )
         try:
             lines = (self.out_dir / name).read_text(errors="replace").strip().splitlines()
@@ -724,6 +748,8 @@ def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
             live.start()
 
         def tick() -> None:
+            if opts.on_tick is not None:
+                opts.on_tick()
             if live is not None:
                 live.update(progress.render(time.monotonic() - t0, title))
             elif opts.progress == "lines":
