@@ -29,6 +29,10 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from sim_bridge.ports import api_target_port  # noqa: E402
+
 REPO = Path(__file__).resolve().parent.parent
 TAKEOFF_ALT_M = 5.0
 
@@ -97,7 +101,7 @@ def probe(autopilot: str, timing: str, instance: int, fly: bool = True) -> Timin
     m = None
     try:
         m = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
-        m.add_any_connection(f"udpin://127.0.0.1:{14540 + instance}")
+        m.add_any_connection(f"udpin://127.0.0.1:{api_target_port(instance)}")
         system = m.first_autopilot(30.0)  # process start-up is slow on a loaded machine
         if system is None:
             raise RuntimeError("MAVSDK: no autopilot")

@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from benchmarks.probe_figures import PROFILES, figures_from_segments
+from sim_bridge.ports import api_target_port
 
 
 class ProbeClient:
@@ -28,7 +29,7 @@ class ProbeClient:
 
         self.m = Mavsdk(Configuration.create_with_component_type(
             ComponentType.COMPANION_COMPUTER))
-        self.m.add_any_connection(f"udpin://127.0.0.1:{14540 + instance}")
+        self.m.add_any_connection(f"udpin://127.0.0.1:{api_target_port(instance)}")
         self.system = self.m.first_autopilot(10.0)
         assert self.system is not None, "MAVSDK: no autopilot"
         self.tel = Telemetry(self.system)

@@ -8,7 +8,8 @@ decodes it. :meth:`Endpoint.service` is called every tick with the time and queu
 
 Instance i speaks as system i+1, component 1, on two links, as PX4 SITL does
 (:func:`default_links` and :func:`sim_bridge.transport.open_udp`): the API link binds
-127.0.0.1:14580+i and sends to 127.0.0.1:14540+i, the GCS link binds 127.0.0.1:18570+i and
+127.0.0.1:14580+i and sends to 127.0.0.1:14540+i (instances 40..254: 16500+i and 15500+i, see
+:mod:`sim_bridge.ports`), the GCS link binds 127.0.0.1:18570+i and
 sends to 127.0.0.1:<gcs_port> (14550 by default, 0 = no GCS link). Each link also replies to
 any peer that sent to it (up to :data:`MAX_PEERS`). A link is a datagram link (UDP: each
 datagram holds whole messages) or a byte stream (serial: a message may span reads).
@@ -61,10 +62,11 @@ import pymap3d
 from sim_bridge import autopilot as ap
 from sim_bridge import signing as sg
 from sim_bridge.params import ParamTable
+from sim_bridge.ports import API_BIND_BASE as API_BIND_BASE
+from sim_bridge.ports import API_TARGET_BASE as API_TARGET_BASE
+from sim_bridge.ports import GCS_BIND_BASE as GCS_BIND_BASE
+from sim_bridge.ports import api_target_port as _api_target
 
-API_BIND_BASE = 14580
-API_TARGET_BASE = 14540
-GCS_BIND_BASE = 18570
 GCS_TARGET_DEFAULT = 14550
 HOST = "127.0.0.1"
 MAX_PEERS = 8
@@ -206,9 +208,10 @@ class Link:
 
 def default_links(instance: int, gcs_port: int = GCS_TARGET_DEFAULT,
                   api_target_port: int | None = None) -> list[LinkSpec]:
-    """PX4 SITL's links of ``instance``: "api" sending to 127.0.0.1:14540+instance (or
-    ``api_target_port``) and, unless ``gcs_port`` is 0, "gcs" sending to 127.0.0.1:gcs_port."""
-    target = API_TARGET_BASE + instance if api_target_port is None else api_target_port
+    """PX4 SITL's links of ``instance``: "api" sending to 127.0.0.1:14540+instance (15500+i
+    from instance 40, :func:`sim_bridge.ports.api_ports`; or ``api_target_port``) and, unless
+    ``gcs_port`` is 0, "gcs" sending to 127.0.0.1:gcs_port."""
+    target = _api_target(instance) if api_target_port is None else api_target_port
     links = [LinkSpec("api", (HOST, target) if target else None, "api")]
     if gcs_port:
         links.append(LinkSpec("gcs", (HOST, gcs_port), "gcs"))

@@ -23,14 +23,9 @@ import socket
 from collections.abc import Iterator
 from typing import Any, Protocol, runtime_checkable
 
-from sim_bridge.endpoint import (
-    API_BIND_BASE,
-    GCS_BIND_BASE,
-    HOST,
-    Endpoint,
-    Link,
-    LinkSpec,
-)
+from sim_bridge.endpoint import HOST, Endpoint, Link, LinkSpec
+from sim_bridge.ports import api_bind_port as _api_bind
+from sim_bridge.ports import gcs_bind_port as _gcs_bind
 
 SERIAL_DEFAULT_BAUD = 57600
 SERIAL_BACKLOG_BYTES = 4096  # what the serial transport holds beyond the device's buffer
@@ -132,10 +127,11 @@ class UdpTransport:
 def open_udp(endpoint: Endpoint, instance: int, api_bind_port: int | None = None,
              gcs_bind_port: int | None = None) -> list[UdpTransport]:
     """Bind the "api" and "gcs" links of ``endpoint`` (those it has) at PX4 SITL's ports for
-    ``instance``: 127.0.0.1:14580+instance and 18570+instance, or the given ports. Raises
+    ``instance``: 127.0.0.1:14580+instance (16500+instance from 40 on,
+    :func:`sim_bridge.ports.api_ports`) and 18570+instance, or the given ports. Raises
     OSError (closing what it bound) if a port is taken."""
-    ports = {"api": API_BIND_BASE + instance if api_bind_port is None else api_bind_port,
-             "gcs": GCS_BIND_BASE + instance if gcs_bind_port is None else gcs_bind_port}
+    ports = {"api": _api_bind(instance) if api_bind_port is None else api_bind_port,
+             "gcs": _gcs_bind(instance) if gcs_bind_port is None else gcs_bind_port}
     made: list[UdpTransport] = []
     try:
         for lk in endpoint.links:

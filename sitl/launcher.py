@@ -8,7 +8,8 @@ For a mission with N agents it starts, in this order,
    about the mission origin), or one ``python -m sim_bridge swarm`` process for all of them
    (``vehicles_in_one_process``; ``--truth-log`` then lists one file per vehicle);
 2. one companion per agent: ``python -m companion run MISSION --agent ID --mavlink
-   udpin://127.0.0.1:(14540+B+i) --log DIR [--zenoh-base-port P]``;
+   udpin://127.0.0.1:(14540+B+i) --log DIR [--zenoh-base-port P]`` (from instance 40 on the port
+   is 15500+B+i: :mod:`sim_bridge.ports`);
 
 captures every process's output in the run directory (``vehicle_<id>.log``,
 ``companion_<id>.stdout`` / ``.stderr``), records their PIDs in ``DIR/pids.json``, follows the
@@ -41,11 +42,12 @@ from typing import IO, Any
 import numpy as np
 
 from cliutil import UserError
+from sim_bridge.ports import api_target_port
 from sitl import report as rpt
 from sitl.progress import Progress
 
-API_PORT_BASE = 14540  # the vehicle of instance I sends to 127.0.0.1:(14540 + I)
-MAX_INSTANCE = 39  # instance >= 40 would bind 14580 + I = 14540 + (I + 40)
+API_PORT_BASE = 14540  # the vehicle of instance I < 40 sends to 127.0.0.1:(14540 + I)
+MAX_INSTANCE = 254  # from instance 40 on the ports are 16500+I / 15500+I (sim_bridge.ports)
 STARTUP_MARGIN_S = 30.0  # added to the mission's phase timeouts for the default --timeout
 FAILURE_GRACE_S = 10.0  # after one companion fails, time the others get to finish on their own
 # after the companions exited, time a vehicle still in the air (landing under its autopilot's
@@ -363,7 +365,7 @@ class Launcher:
         for i, agent in enumerate(self.ids):
             cmd = [
                 self.opts.python, "-m", "companion", "run", str(self.opts.mission_path),
-                "--agent", str(agent), "--mavlink", f"udpin://127.0.0.1:{API_PORT_BASE + b + i}",
+                "--agent", str(agent), "--mavlink", f"udpin://127.0.0.1:{api_target_port(b + i)}",
                 "--log", str(self.out_dir),
                 "--response", self.response, "--autopilot", self.autopilot,
             ]  # fmt: skip
@@ -593,8 +595,8 @@ def check_options(mission: Any, opts: FlyOptions) -> None:
     if opts.instance_base < 0 or opts.instance_base + n - 1 > MAX_INSTANCE:
         raise UserError(
             f"--instance-base {opts.instance_base}: instances {opts.instance_base}.."
-            f"{opts.instance_base + n - 1} leave 0..{MAX_INSTANCE} (ports 14540+I and 14580+I "
-            "would collide); use a smaller base"
+            f"{opts.instance_base + n - 1} leave 0..{MAX_INSTANCE} (sysid = instance + 1 <= 255); "
+            "use a smaller base"
         )
     if opts.timeout_s is not None and opts.timeout_s <= 0:
         raise UserError(f"--timeout {opts.timeout_s}: must be > 0 s")

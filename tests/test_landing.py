@@ -13,6 +13,7 @@ from companion.formation.safety import SafetyParams, safe_command
 from companion.landing import DEFAULT_LANDING, descent_accel, descent_velocity
 from companion.phases import Action, Control, PhaseInputs, PhaseMachine, PhaseTimeouts
 from companion.status import Phase
+from sim_bridge.ports import api_target_port
 
 AMAX = 4.0
 C = 0.5  # collision distance (two 0.5 m vehicles)
@@ -245,7 +246,7 @@ def test_stacked_pair_formation_lands_apart_over_the_wire(spawn, tmp_path):
         err = open(logs / f"companion_{a.id}.err", "w")  # noqa: SIM115 - lives with the process
         comps[a.id] = spawn(
             "companion", "run", str(mission_path), "--agent", str(a.id),
-            "--mavlink", f"udpin://127.0.0.1:{14540 + LANDING_INSTANCE_BASE + i}",
+            "--mavlink", f"udpin://127.0.0.1:{api_target_port(LANDING_INSTANCE_BASE + i)}",
             "--log", str(logs), "--zenoh-base-port", str(LANDING_ZENOH_PORT),
             stdout=err, stderr=subprocess.STDOUT,
         )

@@ -20,6 +20,7 @@ from pymavlink import mavutil
 
 from companion.config import parse_mission
 from companion.errors import UserError
+from sim_bridge.ports import api_target_port
 from sim_bridge.vehicle import EmulatedVehicle
 from tests.conftest import REPO_ROOT, cli_env
 from tests.test_config import MINIMAL
@@ -234,7 +235,7 @@ def test_cli_telemetry_carries_the_error_only_when_realistic(spawn, tmp_path: Pa
     links = {}
     try:
         for inst in (46, 47):
-            m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{14540 + inst}",
+            m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{api_target_port(inst)}",
                                            source_system=255, source_component=190)
             assert m.wait_heartbeat(timeout=5) is not None
             links[inst] = m

@@ -21,11 +21,12 @@ from benchmarks.bench_timing import probe, start_vehicle, stop
 from companion.errors import UserError
 from sim_bridge.flavours.ardupilot import AP_WARMUP
 from sim_bridge.flavours.px4 import PX4_WARMUP
+from sim_bridge.ports import api_target_port
 from sim_bridge.vehicle import EmulatedVehicle, resolve_timing
 
 DT = 1.0 / 250.0
 # This file's emulator instances are BASE..BASE+9 (the range assigned to this work). Note that
-# instance I sends to 14540+I: for I >= 40 that is instance (I-40)'s bind port.
+# instance I >= 40 binds 16500+I and sends to 15500+I (sim_bridge.ports).
 BASE = 50
 
 
@@ -203,8 +204,8 @@ def test_px4_home_is_float32_with_real_timing() -> None:
 
 
 def _pm(instance: int) -> mavutil.mavfile:
-    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{14540 + instance}", source_system=255,
-                                   source_component=190)
+    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{api_target_port(instance)}",
+                                   source_system=255, source_component=190)
     assert m.wait_heartbeat(timeout=5) is not None
     return m
 

@@ -62,7 +62,14 @@ def run(args: argparse.Namespace) -> int:
     truths = truth_log_paths(args.truth_log, instances)
     opts["signing_keys"] = signing_keys(args.signing_key, instances)
     vehicles = open_vehicles(instances, opts, homes, truths)
+    from sim_bridge.ports import api_ports
+
+    spans = []
+    for lo, hi in ((base, min(base + n, 40)), (max(base, 40), base + n)):
+        if lo < hi:
+            (b0, t0), (b1, t1) = api_ports(lo), api_ports(hi - 1)
+            spans.append(f"127.0.0.1:{b0}..{b1} -> 127.0.0.1:{t0}..{t1}")
     label = (f"swarm: {n} {opts['autopilot']} vehicles, instances {base}..{base + n - 1} "
-             f"(sysid {base + 1}..{base + n}), api 127.0.0.1:{14580 + base}+k -> "
-             f"127.0.0.1:{14540 + base}+k{', signed' if opts['signing_keys'] else ''}")
+             f"(sysid {base + 1}..{base + n}), api {', '.join(spans)}"
+             f"{', signed' if opts['signing_keys'] else ''}")
     return run_loop(vehicles, opts, label, f"swarm: {n} vehicles")

@@ -17,7 +17,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     add_vehicle_options(p)
     p.add_argument("--instance", default=None, metavar="I",
-                   help="instance I >= 0: sysid I+1, binds 127.0.0.1:14580+I, sends to 14540+I")
+                   help="instance I in 0..254: sysid I+1; the API link binds 127.0.0.1:14580+I and "
+                   "sends to 14540+I (PX4 SITL), from I = 40 on binds 16500+I, sends to 15500+I")
     p.add_argument("--truth-log", default=None, metavar="PATH",
                    help="write the ground truth (and the estimate) as JSON lines at 20 Hz")
     p.add_argument("--serial", default=None, metavar="serial:///dev/ttyX:BAUD",
@@ -183,10 +184,12 @@ def parse_response_bias(text: str) -> tuple[float, float, float] | None:
 
 def check_ports(instances: list[int], gcs_port: int) -> None:
     """UserError if the GCS target port is some instance's API target port."""
+    from sim_bridge.ports import api_target_port
+
     for i in instances:
-        if gcs_port and gcs_port == 14540 + i:
+        if gcs_port and gcs_port == api_target_port(i):
             raise UserError(
-                f"--gcs-port: {gcs_port} is the API port of instance {i} (14540+{i}); "
+                f"--gcs-port: {gcs_port} is the API port of instance {i}; "
                 "use --gcs-port 0 or another port")
 
 
@@ -337,13 +340,16 @@ def run(args: argparse.Namespace) -> int:
     check_ports([inst], opts["gcs_port"])
     opts["signing_keys"] = signing_keys(args.signing_key, [inst])
     vehicles = open_vehicles([inst], opts, truth_logs=truth_log_paths(args.truth_log, [inst]))
-    gcs = (f"gcs 127.0.0.1:{18570 + inst} -> 127.0.0.1:{opts['gcs_port']}"
+    from sim_bridge.ports import api_ports, gcs_bind_port
+
+    bind, target = api_ports(inst)
+    gcs = (f"gcs 127.0.0.1:{gcs_bind_port(inst)} -> 127.0.0.1:{opts['gcs_port']}"
            if opts["gcs_port"] else "gcs off")
     b = vehicles[0].airframe.response_bias_enu_mps2
     bias = f" (bias NED {b[1]:+.2f},{b[0]:+.2f},{-b[2]:+.2f} m/s^2)" if any(b) else ""
     label = (f"vehicle: instance {inst} sysid {inst + 1} {opts['autopilot']} "
              f"{opts['response']}{bias} estimate {opts['estimate']} timing {vehicles[0].timing}: "
-             f"api 127.0.0.1:{14580 + inst} -> 127.0.0.1:{14540 + inst}, "
+             f"api 127.0.0.1:{bind} -> 127.0.0.1:{target}, "
              f"{gcs}{serial}, home {opts['home'][0]:.7f},{opts['home'][1]:.7f},"
              f"{opts['home'][2]:.1f}{', signed' if opts['signing_keys'] else ''}")
     sys.stdout.flush()

@@ -59,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--instance-base", type=int, default=0, metavar="B",
         help="emulator instance of the first agent (agent index i uses instance B+i, MAVLink "
-        "port 14540+B+i); default 0",
+        "port 14540+B+i, or 15500+B+i from instance 40 on); default 0",
     )  # fmt: skip
     p.add_argument(
         "--zenoh-base-port", type=int, default=None, metavar="P",
