@@ -67,7 +67,8 @@ def step_airframes(airframes: Sequence[Airframe], commands: Sequence[Command],
     batch: list[int] = []
     ref = None
     for k, (af, cmd) in enumerate(zip(airframes, commands, strict=True)):
-        if dt_s > 0.0 and _eligible(af, cmd, dt_s) and (ref is None or af.params == ref.params):
+        if dt_s > 0.0 and _eligible(af, cmd, dt_s) and (ref is None or af.params is ref.params
+                                                  or af.params == ref.params):
             ref = ref or af
             batch.append(k)
     if len(batch) < _MIN_BATCH:

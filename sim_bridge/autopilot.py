@@ -99,6 +99,9 @@ from sim_bridge.autopilot_types import (  # noqa: F401 - re-exported: callers us
 from sim_bridge.flavours import Flavour, flavour_for
 from sim_bridge.params import ParamTable
 
+_NAN3 = np.full(3, np.nan)  # 'no feed-forward' (read-only: shared by every call)
+_NAN3.flags.writeable = False
+
 _INFLIGHT_ALIGN_HEIGHT_M = 1.5  # real timing: in-flight yaw alignment texts above this height
 
 
@@ -400,7 +403,7 @@ class Autopilot:
         return a
 
     def _hold_output(self) -> np.ndarray:
-        return self._pos_vel_loop(self._guid.pos, np.full(3, np.nan), np.full(3, np.nan))
+        return self._pos_vel_loop(self._guid.pos, _NAN3, _NAN3)
 
     def _idle(self) -> Output:
         return Output(np.array([0.0, 0.0, IDLE_DOWN_ACCEL_MPS2]), self._guid.yaw, self.armed)
@@ -412,7 +415,7 @@ class Autopilot:
         height = -self._state.pos_ned_m[2]
         speed = self.flav.land_speed(self.params, height, self.real)
         target = np.array([xy_target[0], xy_target[1], np.nan])
-        return self._pos_vel_loop(target, np.array([np.nan, np.nan, speed]), np.full(3, np.nan))
+        return self._pos_vel_loop(target, np.array([np.nan, np.nan, speed]), _NAN3)
 
     def _climb_start_s(self, spool_s: float) -> float:
         """When a take-off may start climbing: after the motors spun up since arming."""
@@ -468,14 +471,12 @@ class Autopilot:
             if -s.pos_ned_m[2] >= rtl_alt - 0.3:
                 self._rtl_stage = "return"
                 self._guid.pos = np.array([0.0, 0.0, s.pos_ned_m[2]])
-            return self._out(self._pos_vel_loop(self._guid.pos, np.full(3, np.nan),
-                                                np.full(3, np.nan)))
+            return self._out(self._pos_vel_loop(self._guid.pos, _NAN3, _NAN3))
         if self._rtl_stage == "return":
             if math.hypot(s.pos_ned_m[0], s.pos_ned_m[1]) < 0.5:
                 self._rtl_stage = "land"
                 self._guid.pos = np.array([0.0, 0.0, np.nan])
-            return self._out(self._pos_vel_loop(self._guid.pos, np.full(3, np.nan),
-                                                np.full(3, np.nan), vmax_xy=cruise))
+            return self._out(self._pos_vel_loop(self._guid.pos, _NAN3, _NAN3, vmax_xy=cruise))
         if s.on_ground:
             return self._idle()
         return self._out(self._land_output(np.zeros(3)))

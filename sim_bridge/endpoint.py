@@ -60,6 +60,7 @@ from typing import NamedTuple
 import pymap3d
 
 from sim_bridge import autopilot as ap
+from sim_bridge import fastpack as fp
 from sim_bridge import signing as sg
 from sim_bridge.params import ParamTable
 from sim_bridge.ports import API_BIND_BASE as API_BIND_BASE
@@ -70,6 +71,7 @@ from sim_bridge.ports import api_target_port as _api_target
 GCS_TARGET_DEFAULT = 14550
 HOST = "127.0.0.1"
 MAX_PEERS = 8
+FAST_RX_IDS = frozenset({84})  # SET_POSITION_TARGET_LOCAL_NED: decoded by sim_bridge.fastpack
 MAX_QUEUED = 4096  # frames a link keeps for its transport; beyond, new frames are dropped
 PARAM_RATE_HZ = 200.0  # PARAM_VALUE of list requests a link sends per second, all requesters
 PARAM_BURST = 16  # ... and at most this many at once (a token bucket)
@@ -356,6 +358,11 @@ class Endpoint:
         self._handle_datagram(lk, data)
 
     def _handle_datagram(self, lk: Link, data: bytes) -> None:
+        if self.signing is None and not lk.stream:
+            msg = fp.decode_datagram(data, self.M, FAST_RX_IDS)
+            if msg is not None:  # the 50 Hz setpoints: decoded without pymavlink's parser
+                self._handle_guarded(lk, msg)
+                return
         rx = lk.rx
         try:
             msgs = rx.parse_buffer(data) or []
@@ -378,11 +385,14 @@ class Endpoint:
                     self.counters["signing_refused"] += 1
                     self.counters[f"signing_refused:{reason}"] += 1
                     continue
-            try:
-                self._handle(lk, msg)
-            except Exception as exc:  # noqa: BLE001 - a bad message never stops the vehicle
-                self.counters["handler_errors"] += 1
-                self.counters[f"handler_error:{type(exc).__name__}"] += 1
+            self._handle_guarded(lk, msg)
+
+    def _handle_guarded(self, lk: Link, msg) -> None:
+        try:
+            self._handle(lk, msg)
+        except Exception as exc:  # noqa: BLE001 - a bad message never stops the vehicle
+            self.counters["handler_errors"] += 1
+            self.counters[f"handler_error:{type(exc).__name__}"] += 1
 
     def _for_me(self, msg) -> bool:
         ts = getattr(msg, "target_system", 0)
@@ -706,8 +716,9 @@ class Endpoint:
     def _send_heartbeat(self, lk: Link) -> None:
         a = self.autopilot
         self._hb_custom_mode = a.custom_mode()
-        lk.tx.heartbeat_send(MAV_TYPE_QUADROTOR, self.flav.profile.mav_autopilot,
-                             a.base_mode(), a.custom_mode(), a.system_status())
+        fp.send(lk.tx, self.M.MAVLink_heartbeat_message, MAV_TYPE_QUADROTOR,
+                self.flav.profile.mav_autopilot, a.base_mode(), a.custom_mode(),
+                a.system_status(), 3)
         self.counters["heartbeats_sent"] += 1
 
     def _send_message(self, lk: Link, msgid: int) -> None:
@@ -719,20 +730,23 @@ class Endpoint:
             if not self._home_set():
                 return  # no local position before the estimator has one (MAVSDK: "ok" on any)
             k = self._kinematics()
-            tx.local_position_ned_send(t_ms, *k.pos_ned_m, *k.vel_ned_mps)
+            fp.send(tx, self.M.MAVLink_local_position_ned_message, t_ms, *k.pos_ned_m,
+                    *k.vel_ned_mps)
         elif msgid == GLOBAL_POSITION_INT:
             if self.flav.profile.global_position_needs_home and not self._home_set():
                 return  # PX4 publishes no global position before it is valid
             k = self._kinematics()
             lat, lon, alt = self._geodetic()
             v = k.vel_ned_mps
-            tx.global_position_int_send(
-                t_ms, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-                int(round(-k.pos_ned_m[2] * 1000)), _i16(v[0] * 100), _i16(v[1] * 100),
-                _i16(v[2] * 100), int(math.degrees(k.attitude_ned_rad[2]) % 360.0 * 100) % 36000)
+            fp.send(
+                tx, self.M.MAVLink_global_position_int_message, t_ms, int(round(lat * 1e7)),
+                int(round(lon * 1e7)), int(round(alt * 1000)), int(round(-k.pos_ned_m[2] * 1000)),
+                _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100),
+                int(math.degrees(k.attitude_ned_rad[2]) % 360.0 * 100) % 36000)
         elif msgid == ATTITUDE:
             k = self._kinematics()
-            tx.attitude_send(t_ms, *k.attitude_ned_rad, *k.rates_frd_radps)
+            fp.send(tx, self.M.MAVLink_attitude_message, t_ms, *k.attitude_ned_rad,
+                    *k.rates_frd_radps)
         elif msgid == ATTITUDE_QUATERNION:
             k = self._kinematics()
             tx.attitude_quaternion_send(t_ms, *k.quaternion_ned, *k.rates_frd_radps)
@@ -745,7 +759,8 @@ class Endpoint:
         elif msgid in (HIGHRES_IMU, RAW_IMU, SCALED_IMU):
             self._send_imu(lk, msgid)
         elif msgid == EXTENDED_SYS_STATE:
-            tx.extended_sys_state_send(0, self.autopilot.landed_state())
+            fp.send(tx, self.M.MAVLink_extended_sys_state_message, 0,
+                    self.autopilot.landed_state())
         elif msgid == GPS_RAW_INT:
             k = self._kinematics()
             lat, lon, alt = self._geodetic()
@@ -764,7 +779,8 @@ class Endpoint:
             v = k.vel_ned_mps
             gs = math.hypot(v[0], v[1])
             hdg = int(math.degrees(k.attitude_ned_rad[2]) % 360.0)
-            tx.vfr_hud_send(gs, gs, hdg, k.throttle_pct, self._geodetic()[2], -v[2])
+            fp.send(tx, self.M.MAVLink_vfr_hud_message, gs, gs, hdg, k.throttle_pct,
+                    self._geodetic()[2], -v[2])
         elif msgid == HOME_POSITION:
             if not self._home_set():
                 return

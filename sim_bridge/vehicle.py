@@ -34,6 +34,7 @@ import numpy as np
 
 from flightmodel.estimate import EstimateBatch, derive_seed, estimate_params
 from sim_bridge.airframe import Airframe
+from sim_bridge.airframe_batch import step_airframes
 from sim_bridge.autopilot import Autopilot, VehicleState
 from sim_bridge.endpoint import GCS_TARGET_DEFAULT, Endpoint, Kinematics, default_links
 from sim_bridge.faults import FaultSpec, FaultyTransport
@@ -111,6 +112,7 @@ class EmulatedVehicle:
         self.estimate_params = estimate_params(estimate, autopilot, response)
         self.estimator = EstimateBatch(self.estimate_params, (),
                                        keys=derive_seed(seed, instance))
+        self._est_on = self.estimate_params.enabled  # (a property: any() over its constants)
         self._est_dt = 1.0 / ESTIMATE_HZ
         self._next_est_s = self._est_dt
         self._err6 = (*self.estimator.pos_err_m.tolist(), *self.estimator.vel_err_mps.tolist())
@@ -166,7 +168,7 @@ class EmulatedVehicle:
     def _estimate6(self) -> tuple[float, ...]:
         """Estimated (x, y, z, vx, vy, vz) ENU from home as floats (hot path: plain floats)."""
         st = self.airframe.state
-        if not self.estimate_params.enabled:
+        if not self._est_on:
             return tuple(st[0:6])
         e = self._err6
         return (st[0] + e[0], st[1] + e[1], st[2] + e[2], st[3] + e[3], st[4] + e[4],
@@ -198,8 +200,15 @@ class EmulatedVehicle:
     def tick(self, now_s: float, dt_s: float) -> None:
         """Run the autopilot at ``now_s`` and integrate the airframe over ``dt_s`` seconds
         (the estimate error advances every 1 / ESTIMATE_HZ of vehicle time)."""
+        c = self.control(now_s)
+        self.airframe.step(dt_s, c[0:3], c[3], c[4], c[5])
+
+    def control(self, now_s: float) -> tuple[float, float, float, float, bool, bool]:
+        """The autopilot's part of :meth:`tick` at ``now_s``: the airframe command for this
+        tick, (ax, ay, az ENU m/s^2, yaw ENU rad, motors_on, shaped) (see
+        :func:`sim_bridge.airframe_batch.step_airframes`, which steps many vehicles at once)."""
         self.now_s = now_s
-        if self.estimate_params.enabled:
+        if self._est_on:
             while now_s >= self._next_est_s:
                 self.estimator.advance(self._est_dt)
                 self._err6 = (*self.estimator.pos_err_m.tolist(),
@@ -209,8 +218,8 @@ class EmulatedVehicle:
                     self._next_est_s = now_s
         out = self.autopilot.update(now_s, self.state_ned())
         a = out.accel_ned_mps2
-        self.airframe.step(dt_s, (a[1], a[0], -a[2]), 0.5 * math.pi - out.yaw_ned_rad,
-                           out.motors_on, out.shaped)
+        return (float(a[1]), float(a[0]), float(-a[2]), 0.5 * math.pi - out.yaw_ned_rad,
+                out.motors_on, out.shaped)
 
     def service(self, now_s: float) -> None:
         """Send the telemetry, heartbeats and events due at ``now_s``; log the truth."""
@@ -258,8 +267,12 @@ class RealTimeLoop:
     """Step ``vehicles`` together at ``tick_hz`` in real time (see the module docstring)."""
 
     def __init__(self, vehicles: Sequence[EmulatedVehicle], tick_hz: float = TICK_HZ,
-                 max_lag_s: float = 0.1) -> None:
+                 max_lag_s: float = 0.1, batch: bool = True) -> None:
+        """``batch``: step the airframes together (:func:`sim_bridge.airframe_batch.
+        step_airframes`, same result as one by one) when there are several vehicles."""
         self.vehicles = list(vehicles)
+        self.batch = batch and len(self.vehicles) > 1
+        self._airframes = [v.airframe for v in self.vehicles]
         self.dt = 1.0 / tick_hz
         self.max_lag_s = max_lag_s
         self.stats = LoopStats()
@@ -307,8 +320,11 @@ class RealTimeLoop:
                 st.skipped_s += skip * dt
             if lag > dt:
                 self._drain(0.0, sim_t)  # keep handling input while catching up
-            for v in self.vehicles:
-                v.tick(sim_t, dt)
+            if self.batch:
+                step_airframes(self._airframes, [v.control(sim_t) for v in self.vehicles], dt)
+            else:
+                for v in self.vehicles:
+                    v.tick(sim_t, dt)
             sim_t += dt
             next_wall += dt
             st.ticks += 1
