@@ -11,10 +11,11 @@ setpoints (type mask 3135, a gentle per-vehicle sinusoid) at 50 Hz per vehicle a
 to OFFBOARD. Once every vehicle is in OFFBOARD it measures for ``--seconds``:
 
 - the swarm process's CPU (utime + stime from ``/proc/<pid>/stat``) as % of one core, and
-  that divided by the real-time factor (CPU per simulated second: what it needs at real time,
+  that divided by the integrated factor (CPU per simulated second: what it needs at real time,
   the figure that stays meaningful when a loaded machine starves it);
 - the real-time factor: vehicle clock (LOCAL_POSITION_NED ``time_boot_ms``) advanced / wall
-  time, the smallest over the vehicles;
+  time, the smallest over the vehicles (1.0 also when the loop skipped ahead), and the
+  integrated factor: the same counting only steps < 100 ms, i.e. without the skips;
 - the telemetry each vehicle delivered (datagrams/s, LOCAL_POSITION_NED/s, smallest and mean);
 - at the end, the swarm's own line: ticks, wall time (achieved tick rate), overruns.
 
@@ -74,6 +75,7 @@ class Companion:
         self.mav = mav2.MAVLink(self, srcSystem=245, srcComponent=190)
         self.rx = mav2.MAVLink(None)
         self.n_dgrams = self.n_local = 0
+        self.integrated_ms = 0  # vehicle time advanced in steps < 100 ms (not skipped ahead)
         self.first_local: tuple[float, int] | None = None
         self.last_local: tuple[float, int] | None = None
         self.mode = (0, 0)
@@ -103,6 +105,8 @@ class Companion:
             if msgid == 32:
                 self.n_local += 1
                 t_ms = int.from_bytes(data[10:14], "little")
+                if self.last_local is not None and 0 < t_ms - self.last_local[1] < 100:
+                    self.integrated_ms += t_ms - self.last_local[1]
                 self.last_local = (now, t_ms)
                 if self.first_local is None:
                     self.first_local = self.last_local
@@ -151,7 +155,7 @@ def load_main(base: int, count: int, seconds: float, setup_s: float) -> dict:
                 phase, measure_t0 = "measure", now
                 print("measure", flush=True)
                 for c in comps:
-                    c.n_dgrams = c.n_local = 0
+                    c.n_dgrams = c.n_local = c.integrated_ms = 0
                     c.first_local = c.last_local = None
         elif phase == "measure" and now - measure_t0 >= seconds:
             break
@@ -181,6 +185,8 @@ def load_main(base: int, count: int, seconds: float, setup_s: float) -> dict:
         "local_position_hz": {"min": round(min(c.n_local for c in comps) / wall, 1),
                               "mean": round(sum(c.n_local for c in comps) / count / wall, 1)},
         "real_time_factor_min": round(min(rtf), 4) if len(rtf) == count else None,
+        # simulated time really integrated / wall (skips excluded), the smallest over vehicles
+        "integrated_factor_min": round(min(c.integrated_ms for c in comps) / 1000.0 / wall, 4),
         "setpoints_per_vehicle_hz": SETPOINT_HZ,
     }
 
@@ -193,11 +199,13 @@ def run_count(count: int, base: int, seconds: float, tick_hz: float, setup_s: fl
     swarm = subprocess.Popen(
         [sys.executable, "-m", "sim_bridge", "swarm", "--count", str(count), "--instance-base",
          str(base), "--gcs-port", "0", "--tick-hz", f"{tick_hz:g}", *extra],
-        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        start_new_session=True)  # its own autogroup, as under `sim-bridge fly`
     try:
         line = swarm.stdout.readline()
         if "ready" not in line:
             return {"vehicles": count, "error": line.strip()}
+        c_ready = cpu_s(swarm.pid)  # start-up (imports, sockets) done; the loop starts now
         load = subprocess.Popen([sys.executable, __file__, "--load", "--count", str(count),
                                  "--instance-base", str(base), "--seconds", str(seconds),
                                  "--setup-s", str(setup_s)],
@@ -216,6 +224,7 @@ def run_count(count: int, base: int, seconds: float, tick_hz: float, setup_s: fl
             last, c1, t1, lc1 = first, c0, t0 + 1e-9, lc0
         load.wait(timeout=60)
         res = json.loads(last)
+        c_end = cpu_s(swarm.pid)
     finally:
         swarm.send_signal(signal.SIGTERM)
         tail, _ = swarm.communicate(timeout=30)
@@ -225,13 +234,16 @@ def run_count(count: int, base: int, seconds: float, tick_hz: float, setup_s: fl
     if m:
         ticks, wall = int(m.group(1)), float(m.group(2))
         stats = {"tick_rate_hz": round(ticks / wall, 1), "tick_hz": tick_hz,
+                 # CPU per tick of the whole loop run (take-off and offboard) x the tick rate
+                 "swarm_cpu_percent_per_tick_at_real_time": round(
+                     100.0 * (c_end - c_ready) / ticks * tick_hz, 1),
                  "overruns": int(m.group(3)), "skipped_s": float(m.group(4)),
                  "max_lag_ms": float(m.group(5))}
     cpu = 100.0 * (c1 - c0) / (t1 - t0)
-    rtf = res.get("real_time_factor_min")
+    integ = res.get("integrated_factor_min")
     return {"vehicles": count, "swarm_cpu_percent": round(cpu, 1),
-            # CPU per simulated second: what the swarm needs of a core to keep real time
-            "swarm_cpu_percent_at_real_time": round(cpu / rtf, 1) if rtf else None,
+            # CPU per simulated second integrated: what the swarm needs of a core at real time
+            "swarm_cpu_percent_at_real_time": round(cpu / integ, 1) if integ else None,
             "load_generator_cpu_percent": round(100.0 * (lc1 - lc0) / (t1 - t0), 1),
             **stats, **res, "loadavg_1min": [round(load1, 2), round(os.getloadavg()[0], 2)]}
 

@@ -51,6 +51,7 @@ from sim_bridge.truth import TruthLog
 
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL default home (lat deg, lon deg, m AMSL)
 TICK_HZ = 250.0
+WAKE_PER_TICK_FROM = 8  # RealTimeLoop: a loop of this many vehicles wakes once per tick
 ESTIMATE_HZ = 50.0  # the estimate error advances at this rate (as in the flight-model simulator)
 TIMING_CHOICES = ("auto", "real", "fast")
 
@@ -267,11 +268,18 @@ class RealTimeLoop:
     """Step ``vehicles`` together at ``tick_hz`` in real time (see the module docstring)."""
 
     def __init__(self, vehicles: Sequence[EmulatedVehicle], tick_hz: float = TICK_HZ,
-                 max_lag_s: float = 0.1, batch: bool = True) -> None:
+                 max_lag_s: float = 0.1, batch: bool = True,
+                 wake_per_tick: bool | None = None) -> None:
         """``batch``: step the airframes together (:func:`sim_bridge.airframe_batch.
-        step_airframes`, same result as one by one) when there are several vehicles."""
+        step_airframes`, same result as one by one) when there are several vehicles.
+        ``wake_per_tick``: sleep until the next tick and read every socket then (one wake-up
+        per tick) instead of waking for each datagram; None = on from WAKE_PER_TICK_FROM
+        vehicles. Either way a datagram is handled with the time of the next tick and acts
+        from that tick on; per tick only its reply (an ACK) may leave up to one tick later."""
         self.vehicles = list(vehicles)
         self.batch = batch and len(self.vehicles) > 1
+        self.wake_per_tick = (len(self.vehicles) >= WAKE_PER_TICK_FROM if wake_per_tick is None
+                              else wake_per_tick)
         self._airframes = [v.airframe for v in self.vehicles]
         self.dt = 1.0 / tick_hz
         self.max_lag_s = max_lag_s
@@ -303,7 +311,10 @@ class RealTimeLoop:
             if now >= end:
                 break
             if now < next_wall:
-                self._drain(next_wall - now, sim_t)
+                if self.wake_per_tick:
+                    time.sleep(next_wall - now)
+                else:
+                    self._drain(next_wall - now, sim_t)
                 continue
             lag = now - next_wall
             if lag > st.max_lag_s:
@@ -318,8 +329,8 @@ class RealTimeLoop:
                 next_wall += skip * dt
                 st.overruns += 1
                 st.skipped_s += skip * dt
-            if lag > dt:
-                self._drain(0.0, sim_t)  # keep handling input while catching up
+            if lag > dt or self.wake_per_tick:
+                self._drain(0.0, sim_t)  # what arrived since the last tick
             if self.batch:
                 step_airframes(self._airframes, [v.control(sim_t) for v in self.vehicles], dt)
             else:
