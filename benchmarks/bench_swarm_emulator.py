@@ -24,6 +24,7 @@ private network namespace (``ip netns add X; ip netns exec X ip link set lo up; 
 X python3 benchmarks/bench_swarm_emulator.py``) or with a --instance-base nobody uses.
 
     python3 benchmarks/bench_swarm_emulator.py --counts 16,32,64 --seconds 20
+    python3 benchmarks/bench_swarm_emulator.py --in-process --counts 64 --seconds 5
 """
 
 from __future__ import annotations
@@ -248,6 +249,49 @@ def run_count(count: int, base: int, seconds: float, tick_hz: float, setup_s: fl
             **stats, **res, "loadavg_1min": [round(load1, 2), round(os.getloadavg()[0], 2)]}
 
 
+def in_process(count: int, seconds: float, batch: bool, port_base: int = 24000) -> dict:
+    """``count`` hovering vehicles stepped on a simulated clock in THIS process (no wall
+    clock, no client: the telemetry goes to unbound private ports 25000+k) at 100 Hz with the
+    companion's stream rates; CPU per simulated second, with the airframes batched or not."""
+    from sim_bridge.airframe_batch import step_airframes
+    from sim_bridge.vehicle import EmulatedVehicle
+
+    vs = [EmulatedVehicle(k, gcs_port=0, api_bind_port=port_base + k,
+                          api_target_port=port_base + 1000 + k) for k in range(count)]
+    for v in vs:
+        v.autopilot.update(0.0, v.state_ned())
+        assert v.autopilot.arm(0.0).ok and v.autopilot.takeoff(0.0, math.nan).ok
+        lk = v.endpoint.link("api")
+        for msgid, hz in STREAMS_HZ.items():
+            lk.set_rate(msgid, 1.0 / hz, 0.0)
+    dt, t = 0.01, 0.0
+
+    def run(ticks: int) -> None:
+        nonlocal t
+        for _ in range(ticks):
+            if batch:
+                step_airframes([v.airframe for v in vs], [v.control(t) for v in vs], dt)
+            else:
+                for v in vs:
+                    v.tick(t, dt)
+            t += dt
+            for v in vs:
+                v.service(t)
+
+    try:
+        run(400)  # take off, settle in HOLD
+        c0 = time.process_time()
+        run(int(seconds / dt))
+        cpu = time.process_time() - c0
+    finally:
+        for v in vs:
+            v.close()
+    return {"vehicles": count, "batch": batch, "flying": sum(not v.airframe.on_ground
+                                                             for v in vs),
+            "cpu_percent_at_real_time": round(100.0 * cpu / seconds, 1),
+            "loadavg_1min": round(os.getloadavg()[0], 2)}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--counts", default="16,32,64", help="vehicle counts (default 16,32,64)")
@@ -258,11 +302,19 @@ def main() -> int:
     ap.add_argument("--swarm-arg", action="append", default=[], help="extra swarm option")
     ap.add_argument("--nice", type=int, default=None,
                     help="renice the swarm (and its autogroup) as `sim-bridge fly` does (-10)")
+    ap.add_argument("--in-process", action="store_true",
+                    help="instead: step the vehicles in this process on a simulated clock, "
+                    "batched and one by one, alternately (CPU per simulated second)")
     ap.add_argument("--load", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--count", type=int, default=1, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.load:
         print(json.dumps(load_main(args.instance_base, args.count, args.seconds, args.setup_s)))
+        return 0
+    if args.in_process:
+        for n in (int(x) for x in args.counts.split(",") if x):
+            for batch in (False, True):
+                print(json.dumps(in_process(n, args.seconds, batch)), flush=True)
         return 0
     for n in (int(x) for x in args.counts.split(",") if x):
         print(json.dumps(run_count(n, args.instance_base, args.seconds, args.tick_hz,

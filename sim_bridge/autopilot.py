@@ -148,6 +148,7 @@ class Autopilot:
         self._last_update_s: float | None = None
         self._inflight_aligned = False
         self.params = params
+        self._limits_cache: tuple[int, object] | None = None  # (params.version, LoopLimits)
         self.home_alt_amsl_m = float(home_alt_amsl_m)
         self.mode = flav.profile.boot_mode
         self.armed = False
@@ -383,7 +384,11 @@ class Autopilot:
         Gains and default limits: the flavour's :meth:`~sim_bridge.flavours.Flavour.loop_limits`.
         """
         s = self._state
-        lim = self.flav.loop_limits(self.params)
+        cached = self._limits_cache
+        if cached is None or cached[0] != self.params.version:  # the parameters changed
+            cached = self._limits_cache = (self.params.version,
+                                           self.flav.loop_limits(self.params))
+        lim = cached[1]
         vmax_xy = lim.vmax_xy if vmax_xy is None else vmax_xy
         vmax_up = lim.vmax_up if vmax_up is None else vmax_up
         vmax_dn = lim.vmax_dn if vmax_dn is None else vmax_dn

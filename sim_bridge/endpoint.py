@@ -169,6 +169,7 @@ class Link:
         self.default_rates = dict(rates)
         self.interval_s: dict[int, float] = {m: 1.0 / r for m, r in rates.items() if r > 0}
         self.next_due: dict[int, float] = {}
+        self.next_any = -math.inf  # the earliest of next_due (-inf: not known, look)
         # parameter lists in progress: requester -> indices still to send (oldest first)
         self.param_lists: dict[Peer | None, deque[int]] = {}
         self.param_tokens = float(PARAM_BURST)
@@ -200,6 +201,7 @@ class Link:
 
     def set_rate(self, msgid: int, interval_s: float | None, now_s: float) -> None:
         """Stream ``msgid`` every ``interval_s`` seconds (None = off)."""
+        self.next_any = -math.inf
         if interval_s is None:
             self.interval_s.pop(msgid, None)
             self.next_due.pop(msgid, None)
@@ -703,13 +705,18 @@ class Endpoint:
             for lk in self.links:
                 self._send_heartbeat(lk)
         for lk in self.links:
-            due = lk.next_due
-            for msgid, iv in lk.interval_s.items():
-                t = due.get(msgid, now_s)
-                if now_s >= t:
-                    # keep the phase, but never fall more than one period behind
-                    due[msgid] = max(t + iv, now_s)
-                    self._send_message(lk, msgid)
+            if now_s >= lk.next_any:  # some stream is due (else skip the whole schedule)
+                due = lk.next_due
+                earliest = math.inf
+                for msgid, iv in lk.interval_s.items():
+                    t = due.get(msgid, now_s)
+                    if now_s >= t:
+                        # keep the phase, but never fall more than one period behind
+                        t = due[msgid] = max(t + iv, now_s)
+                        self._send_message(lk, msgid)
+                    if t < earliest:
+                        earliest = t
+                lk.next_any = earliest
             if lk.param_lists:
                 self._serve_param_lists(lk, now_s)
 

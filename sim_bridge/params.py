@@ -36,6 +36,7 @@ class ParamTable:
         self._params: dict[str, Param] = {p.name: p for p in params}
         self._order = [p.name for p in params]
         self.bytewise_ints = bytewise_ints
+        self.version = 0  # incremented by every set(): lets users cache derived values
 
     @classmethod
     def for_autopilot(cls, autopilot: str, sysid: int) -> ParamTable:
@@ -82,6 +83,7 @@ class ParamTable:
         if not (p.minimum <= value <= p.maximum):
             return False
         p.value = int(round(value)) if p.ptype == PARAM_TYPE_INT32 else float(value)
+        self.version += 1
         return True
 
     def wire_value(self, p: Param) -> float:
