@@ -252,9 +252,12 @@ def run_count(count: int, base: int, seconds: float, tick_hz: float, setup_s: fl
 def in_process(count: int, seconds: float, batch: bool, port_base: int = 24000) -> dict:
     """``count`` hovering vehicles stepped on a simulated clock in THIS process (no wall
     clock, no client: the telemetry goes to unbound private ports 25000+k) at 100 Hz with the
-    companion's stream rates; CPU per simulated second, with the airframes batched or not."""
-    from sim_bridge.airframe_batch import step_airframes
+    companion's stream rates and a 50 Hz setpoint each (handed to the endpoint as a transport
+    would); CPU per simulated second, with the airframes batched or not."""
     from sim_bridge.vehicle import EmulatedVehicle
+
+    if batch:
+        from sim_bridge.airframe_batch import step_airframes
 
     vs = [EmulatedVehicle(k, gcs_port=0, api_bind_port=port_base + k,
                           api_target_port=port_base + 1000 + k) for k in range(count)]
@@ -265,10 +268,22 @@ def in_process(count: int, seconds: float, batch: bool, port_base: int = 24000) 
         for msgid, hz in STREAMS_HZ.items():
             lk.set_rate(msgid, 1.0 / hz, 0.0)
     dt, t = 0.01, 0.0
+    # one companion setpoint per vehicle every second tick (50 Hz), handed to the endpoint as
+    # the UDP transport would (decode + autopilot, no socket)
+    enc = mav2.MAVLink(None, srcSystem=245, srcComponent=190)
+    frames = [(v.endpoint.link("api"), bytes(mav2.MAVLink_set_position_target_local_ned_message(
+        0, v.sysid, 1, mav2.MAV_FRAME_LOCAL_NED, ACCEL_MASK, 0, 0, 0, 0, 0, 0, 0.1, -0.1, 0.0, 0,
+        0).pack(enc))) for v in vs]
+    peer = ("127.0.0.1", 1)
+    k_tick = 0
 
     def run(ticks: int) -> None:
-        nonlocal t
+        nonlocal t, k_tick
         for _ in range(ticks):
+            k_tick += 1
+            if k_tick % 2 == 0:
+                for v, (lk, frame) in zip(vs, frames, strict=True):
+                    v.endpoint.receive(lk, frame, peer, t)
             if batch:
                 step_airframes([v.airframe for v in vs], [v.control(t) for v in vs], dt)
             else:
@@ -305,6 +320,8 @@ def main() -> int:
     ap.add_argument("--in-process", action="store_true",
                     help="instead: step the vehicles in this process on a simulated clock, "
                     "batched and one by one, alternately (CPU per simulated second)")
+    ap.add_argument("--no-batch", action="store_true",
+                    help="--in-process: only the one-by-one stepping (runs on older code)")
     ap.add_argument("--load", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--count", type=int, default=1, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -313,7 +330,7 @@ def main() -> int:
         return 0
     if args.in_process:
         for n in (int(x) for x in args.counts.split(",") if x):
-            for batch in (False, True):
+            for batch in (False, True)[:1 if args.no_batch else 2]:
                 print(json.dumps(in_process(n, args.seconds, batch)), flush=True)
         return 0
     for n in (int(x) for x in args.counts.split(",") if x):
