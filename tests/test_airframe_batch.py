@@ -81,3 +81,28 @@ def test_vehicles_outside_the_batch_step_on_their_own() -> None:
         assert a.state == b.state and a.on_ground == b.on_ground
         assert a.nonfinite_commands == b.nonfinite_commands
     assert not solo[0].on_ground and solo[1].on_ground  # took off; touched down
+
+
+def test_swarm_of_emulated_vehicles_batched_flies_as_one_by_one() -> None:
+    """EmulatedVehicle.control + the batch (what RealTimeLoop runs for a swarm) against
+    EmulatedVehicle.tick for each: arm, take off, hold; identical trajectories (in memory)."""
+    from sim_bridge.vehicle import EmulatedVehicle
+
+    def make() -> list[EmulatedVehicle]:
+        vs = [EmulatedVehicle(40 + k, gcs_port=0, udp=False) for k in range(4)]
+        for v in vs:
+            v.autopilot.update(0.0, v.state_ned())
+            assert v.autopilot.arm(0.0).ok and v.autopilot.takeoff(0.0, math.nan).ok
+        return vs
+
+    solo, batch = make(), make()
+    dt, batched = 0.01, 0
+    for i in range(600):
+        t = i * dt
+        for v in solo:
+            v.tick(t, dt)
+        batched += step_airframes([v.airframe for v in batch], [v.control(t) for v in batch], dt)
+    assert batched > 0 and all(not v.airframe.on_ground for v in solo)
+    for a, b in zip(solo, batch, strict=True):
+        assert a.airframe.state == b.airframe.state
+        assert a.autopilot.mode_name() == b.autopilot.mode_name()
