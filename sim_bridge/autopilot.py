@@ -99,6 +99,9 @@ from sim_bridge.autopilot_types import (  # noqa: F401 - re-exported: callers us
 from sim_bridge.flavours import Flavour, flavour_for
 from sim_bridge.params import ParamTable
 
+_NAN3 = np.full(3, np.nan)  # 'no feed-forward' (read-only: shared by every call)
+_NAN3.flags.writeable = False
+
 _INFLIGHT_ALIGN_HEIGHT_M = 1.5  # real timing: in-flight yaw alignment texts above this height
 
 
@@ -145,6 +148,7 @@ class Autopilot:
         self._last_update_s: float | None = None
         self._inflight_aligned = False
         self.params = params
+        self._limits_cache: tuple[int, object] | None = None  # (params.version, LoopLimits)
         self.home_alt_amsl_m = float(home_alt_amsl_m)
         self.mode = flav.profile.boot_mode
         self.armed = False
@@ -380,7 +384,11 @@ class Autopilot:
         Gains and default limits: the flavour's :meth:`~sim_bridge.flavours.Flavour.loop_limits`.
         """
         s = self._state
-        lim = self.flav.loop_limits(self.params)
+        cached = self._limits_cache
+        if cached is None or cached[0] != self.params.version:  # the parameters changed
+            cached = self._limits_cache = (self.params.version,
+                                           self.flav.loop_limits(self.params))
+        lim = cached[1]
         vmax_xy = lim.vmax_xy if vmax_xy is None else vmax_xy
         vmax_up = lim.vmax_up if vmax_up is None else vmax_up
         vmax_dn = lim.vmax_dn if vmax_dn is None else vmax_dn
@@ -400,7 +408,7 @@ class Autopilot:
         return a
 
     def _hold_output(self) -> np.ndarray:
-        return self._pos_vel_loop(self._guid.pos, np.full(3, np.nan), np.full(3, np.nan))
+        return self._pos_vel_loop(self._guid.pos, _NAN3, _NAN3)
 
     def _idle(self) -> Output:
         return Output(np.array([0.0, 0.0, IDLE_DOWN_ACCEL_MPS2]), self._guid.yaw, self.armed)
@@ -412,7 +420,7 @@ class Autopilot:
         height = -self._state.pos_ned_m[2]
         speed = self.flav.land_speed(self.params, height, self.real)
         target = np.array([xy_target[0], xy_target[1], np.nan])
-        return self._pos_vel_loop(target, np.array([np.nan, np.nan, speed]), np.full(3, np.nan))
+        return self._pos_vel_loop(target, np.array([np.nan, np.nan, speed]), _NAN3)
 
     def _climb_start_s(self, spool_s: float) -> float:
         """When a take-off may start climbing: after the motors spun up since arming."""
@@ -468,14 +476,12 @@ class Autopilot:
             if -s.pos_ned_m[2] >= rtl_alt - 0.3:
                 self._rtl_stage = "return"
                 self._guid.pos = np.array([0.0, 0.0, s.pos_ned_m[2]])
-            return self._out(self._pos_vel_loop(self._guid.pos, np.full(3, np.nan),
-                                                np.full(3, np.nan)))
+            return self._out(self._pos_vel_loop(self._guid.pos, _NAN3, _NAN3))
         if self._rtl_stage == "return":
             if math.hypot(s.pos_ned_m[0], s.pos_ned_m[1]) < 0.5:
                 self._rtl_stage = "land"
                 self._guid.pos = np.array([0.0, 0.0, np.nan])
-            return self._out(self._pos_vel_loop(self._guid.pos, np.full(3, np.nan),
-                                                np.full(3, np.nan), vmax_xy=cruise))
+            return self._out(self._pos_vel_loop(self._guid.pos, _NAN3, _NAN3, vmax_xy=cruise))
         if s.on_ground:
             return self._idle()
         return self._out(self._land_output(np.zeros(3)))

@@ -8,7 +8,8 @@ decodes it. :meth:`Endpoint.service` is called every tick with the time and queu
 
 Instance i speaks as system i+1, component 1, on two links, as PX4 SITL does
 (:func:`default_links` and :func:`sim_bridge.transport.open_udp`): the API link binds
-127.0.0.1:14580+i and sends to 127.0.0.1:14540+i, the GCS link binds 127.0.0.1:18570+i and
+127.0.0.1:14580+i and sends to 127.0.0.1:14540+i (instances 40..254: 16500+i and 15500+i, see
+:mod:`sim_bridge.ports`), the GCS link binds 127.0.0.1:18570+i and
 sends to 127.0.0.1:<gcs_port> (14550 by default, 0 = no GCS link). Each link also replies to
 any peer that sent to it (up to :data:`MAX_PEERS`). A link is a datagram link (UDP: each
 datagram holds whole messages) or a byte stream (serial: a message may span reads).
@@ -59,15 +60,18 @@ from typing import NamedTuple
 import pymap3d
 
 from sim_bridge import autopilot as ap
+from sim_bridge import fastpack as fp
 from sim_bridge import signing as sg
 from sim_bridge.params import ParamTable
+from sim_bridge.ports import API_BIND_BASE as API_BIND_BASE
+from sim_bridge.ports import API_TARGET_BASE as API_TARGET_BASE
+from sim_bridge.ports import GCS_BIND_BASE as GCS_BIND_BASE
+from sim_bridge.ports import api_target_port as _api_target
 
-API_BIND_BASE = 14580
-API_TARGET_BASE = 14540
-GCS_BIND_BASE = 18570
 GCS_TARGET_DEFAULT = 14550
 HOST = "127.0.0.1"
 MAX_PEERS = 8
+FAST_RX_IDS = frozenset({84})  # SET_POSITION_TARGET_LOCAL_NED: decoded by sim_bridge.fastpack
 MAX_QUEUED = 4096  # frames a link keeps for its transport; beyond, new frames are dropped
 PARAM_RATE_HZ = 200.0  # PARAM_VALUE of list requests a link sends per second, all requesters
 PARAM_BURST = 16  # ... and at most this many at once (a token bucket)
@@ -165,6 +169,7 @@ class Link:
         self.default_rates = dict(rates)
         self.interval_s: dict[int, float] = {m: 1.0 / r for m, r in rates.items() if r > 0}
         self.next_due: dict[int, float] = {}
+        self.next_any = -math.inf  # the earliest of next_due (-inf: not known, look)
         # parameter lists in progress: requester -> indices still to send (oldest first)
         self.param_lists: dict[Peer | None, deque[int]] = {}
         self.param_tokens = float(PARAM_BURST)
@@ -196,6 +201,7 @@ class Link:
 
     def set_rate(self, msgid: int, interval_s: float | None, now_s: float) -> None:
         """Stream ``msgid`` every ``interval_s`` seconds (None = off)."""
+        self.next_any = -math.inf
         if interval_s is None:
             self.interval_s.pop(msgid, None)
             self.next_due.pop(msgid, None)
@@ -206,9 +212,10 @@ class Link:
 
 def default_links(instance: int, gcs_port: int = GCS_TARGET_DEFAULT,
                   api_target_port: int | None = None) -> list[LinkSpec]:
-    """PX4 SITL's links of ``instance``: "api" sending to 127.0.0.1:14540+instance (or
-    ``api_target_port``) and, unless ``gcs_port`` is 0, "gcs" sending to 127.0.0.1:gcs_port."""
-    target = API_TARGET_BASE + instance if api_target_port is None else api_target_port
+    """PX4 SITL's links of ``instance``: "api" sending to 127.0.0.1:14540+instance (15500+i
+    from instance 40, :func:`sim_bridge.ports.api_ports`; or ``api_target_port``) and, unless
+    ``gcs_port`` is 0, "gcs" sending to 127.0.0.1:gcs_port."""
+    target = _api_target(instance) if api_target_port is None else api_target_port
     links = [LinkSpec("api", (HOST, target) if target else None, "api")]
     if gcs_port:
         links.append(LinkSpec("gcs", (HOST, gcs_port), "gcs"))
@@ -353,6 +360,11 @@ class Endpoint:
         self._handle_datagram(lk, data)
 
     def _handle_datagram(self, lk: Link, data: bytes) -> None:
+        if self.signing is None and not lk.stream:
+            msg = fp.decode_datagram(data, self.M, FAST_RX_IDS)
+            if msg is not None:  # the 50 Hz setpoints: decoded without pymavlink's parser
+                self._handle_guarded(lk, msg)
+                return
         rx = lk.rx
         try:
             msgs = rx.parse_buffer(data) or []
@@ -375,11 +387,14 @@ class Endpoint:
                     self.counters["signing_refused"] += 1
                     self.counters[f"signing_refused:{reason}"] += 1
                     continue
-            try:
-                self._handle(lk, msg)
-            except Exception as exc:  # noqa: BLE001 - a bad message never stops the vehicle
-                self.counters["handler_errors"] += 1
-                self.counters[f"handler_error:{type(exc).__name__}"] += 1
+            self._handle_guarded(lk, msg)
+
+    def _handle_guarded(self, lk: Link, msg) -> None:
+        try:
+            self._handle(lk, msg)
+        except Exception as exc:  # noqa: BLE001 - a bad message never stops the vehicle
+            self.counters["handler_errors"] += 1
+            self.counters[f"handler_error:{type(exc).__name__}"] += 1
 
     def _for_me(self, msg) -> bool:
         ts = getattr(msg, "target_system", 0)
@@ -690,21 +705,27 @@ class Endpoint:
             for lk in self.links:
                 self._send_heartbeat(lk)
         for lk in self.links:
-            due = lk.next_due
-            for msgid, iv in lk.interval_s.items():
-                t = due.get(msgid, now_s)
-                if now_s >= t:
-                    # keep the phase, but never fall more than one period behind
-                    due[msgid] = max(t + iv, now_s)
-                    self._send_message(lk, msgid)
+            if now_s >= lk.next_any:  # some stream is due (else skip the whole schedule)
+                due = lk.next_due
+                earliest = math.inf
+                for msgid, iv in lk.interval_s.items():
+                    t = due.get(msgid, now_s)
+                    if now_s >= t:
+                        # keep the phase, but never fall more than one period behind
+                        t = due[msgid] = max(t + iv, now_s)
+                        self._send_message(lk, msgid)
+                    if t < earliest:
+                        earliest = t
+                lk.next_any = earliest
             if lk.param_lists:
                 self._serve_param_lists(lk, now_s)
 
     def _send_heartbeat(self, lk: Link) -> None:
         a = self.autopilot
         self._hb_custom_mode = a.custom_mode()
-        lk.tx.heartbeat_send(MAV_TYPE_QUADROTOR, self.flav.profile.mav_autopilot,
-                             a.base_mode(), a.custom_mode(), a.system_status())
+        fp.send(lk.tx, self.M.MAVLink_heartbeat_message, MAV_TYPE_QUADROTOR,
+                self.flav.profile.mav_autopilot, a.base_mode(), a.custom_mode(),
+                a.system_status(), 3)
         self.counters["heartbeats_sent"] += 1
 
     def _send_message(self, lk: Link, msgid: int) -> None:
@@ -716,20 +737,23 @@ class Endpoint:
             if not self._home_set():
                 return  # no local position before the estimator has one (MAVSDK: "ok" on any)
             k = self._kinematics()
-            tx.local_position_ned_send(t_ms, *k.pos_ned_m, *k.vel_ned_mps)
+            fp.send(tx, self.M.MAVLink_local_position_ned_message, t_ms, *k.pos_ned_m,
+                    *k.vel_ned_mps)
         elif msgid == GLOBAL_POSITION_INT:
             if self.flav.profile.global_position_needs_home and not self._home_set():
                 return  # PX4 publishes no global position before it is valid
             k = self._kinematics()
             lat, lon, alt = self._geodetic()
             v = k.vel_ned_mps
-            tx.global_position_int_send(
-                t_ms, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-                int(round(-k.pos_ned_m[2] * 1000)), _i16(v[0] * 100), _i16(v[1] * 100),
-                _i16(v[2] * 100), int(math.degrees(k.attitude_ned_rad[2]) % 360.0 * 100) % 36000)
+            fp.send(
+                tx, self.M.MAVLink_global_position_int_message, t_ms, int(round(lat * 1e7)),
+                int(round(lon * 1e7)), int(round(alt * 1000)), int(round(-k.pos_ned_m[2] * 1000)),
+                _i16(v[0] * 100), _i16(v[1] * 100), _i16(v[2] * 100),
+                int(math.degrees(k.attitude_ned_rad[2]) % 360.0 * 100) % 36000)
         elif msgid == ATTITUDE:
             k = self._kinematics()
-            tx.attitude_send(t_ms, *k.attitude_ned_rad, *k.rates_frd_radps)
+            fp.send(tx, self.M.MAVLink_attitude_message, t_ms, *k.attitude_ned_rad,
+                    *k.rates_frd_radps)
         elif msgid == ATTITUDE_QUATERNION:
             k = self._kinematics()
             tx.attitude_quaternion_send(t_ms, *k.quaternion_ned, *k.rates_frd_radps)
@@ -742,7 +766,8 @@ class Endpoint:
         elif msgid in (HIGHRES_IMU, RAW_IMU, SCALED_IMU):
             self._send_imu(lk, msgid)
         elif msgid == EXTENDED_SYS_STATE:
-            tx.extended_sys_state_send(0, self.autopilot.landed_state())
+            fp.send(tx, self.M.MAVLink_extended_sys_state_message, 0,
+                    self.autopilot.landed_state())
         elif msgid == GPS_RAW_INT:
             k = self._kinematics()
             lat, lon, alt = self._geodetic()
@@ -761,7 +786,8 @@ class Endpoint:
             v = k.vel_ned_mps
             gs = math.hypot(v[0], v[1])
             hdg = int(math.degrees(k.attitude_ned_rad[2]) % 360.0)
-            tx.vfr_hud_send(gs, gs, hdg, k.throttle_pct, self._geodetic()[2], -v[2])
+            fp.send(tx, self.M.MAVLink_vfr_hud_message, gs, gs, hdg, k.throttle_pct,
+                    self._geodetic()[2], -v[2])
         elif msgid == HOME_POSITION:
             if not self._home_set():
                 return
