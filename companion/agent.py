@@ -191,6 +191,13 @@ class Agent:
 
             mcfg = mesh_config_for(self.mission, self.agent_id, self.zenoh_base_port)
             self._mesh = Mesh(mcfg, watch_ids=self.cfg.peers)
+            from companion.mesh.doctor import DoctorInfo
+            from companion.preflight import mission_sha256
+
+            # answers `companion doctor` of the other drones from start-up (before arming)
+            self._mesh.serve_doctor(DoctorInfo(self.agent_id, self.mission.mission.name,
+                                               mission_sha256(self.mission), "run",
+                                               lambda: self.phase.name))
         if self._link is None:
             from companion.vehicle.link import open_link
             from companion.vehicle.sanitise import Plausibility

@@ -1,4 +1,4 @@
-"""`companion` command line: check, simulate, run, ctl, keys, router.
+"""`companion` command line: check, simulate, run, ctl, keys, router, doctor.
 
 Each sub-command lives in ``companion.commands.<name>`` and provides ``register(subparsers)``,
 which adds its parser and sets ``func`` (a callable taking the parsed args, returning the exit
@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 from cliutil import build_parser, run_cli
 
-SUBCOMMANDS = ("check", "simulate", "run", "ctl", "keys", "router")
+SUBCOMMANDS = ("check", "simulate", "run", "ctl", "keys", "router", "doctor")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

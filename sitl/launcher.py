@@ -41,6 +41,7 @@ from typing import IO, Any
 import numpy as np
 
 from cliutil import UserError
+from companion.preflight import deployment_failsafe_params
 from sitl import report as rpt
 from sitl.progress import Progress
 
@@ -64,10 +65,10 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 #: loss, after COM_OF_LOSS_T = 1 s; the default 0 falls back to NAV_RCL_ACT without RC: Return,
 #: a climb to RTL_RETURN_ALT through the other vehicles); ArduCopter FS_GCS_ENABLE = 5 (Land
 #: after FS_GCS_TIMEOUT = 5 s without the HEARTBEAT of SYSID_MYGCS = 1, MAVSDK's companion
-#: system id; GUID_TIMEOUT alone only stops the vehicle, hovering in GUIDED)
+#: system id; GUID_TIMEOUT alone only stops the vehicle, hovering in GUIDED). The one definition
+#: is companion.preflight.REQUIRED_PARAMS, which `companion doctor` checks.
 DEPLOYMENT_FAILSAFE_PARAMS: dict[str, tuple[str, ...]] = {
-    "px4": ("COM_OF_LOSS_T=1.0", "COM_OBL_RC_ACT=4"),
-    "ardupilot": ("FS_GCS_ENABLE=5", "FS_GCS_TIMEOUT=5", "SYSID_MYGCS=1"),
+    name: deployment_failsafe_params(name) for name in ("px4", "ardupilot")
 }
 
 

@@ -3,7 +3,8 @@
 Key space (``<p>`` = transport prefix, ``<m>`` = mission name):
 ``<p>/<m>/agent/<id>/state`` (72-byte state message), ``<p>/<m>/alive/<id>`` (liveliness token),
 ``<p>/<m>/cmd`` (32-byte version-2 command message: nonce and send time, see
-:class:`~companion.mesh.messages.CommandGate`).
+:class:`~companion.mesh.messages.CommandGate`), ``<p>/<m>/agent/<id>/doctor`` (the preflight
+queryable, :mod:`companion.mesh.doctor`).
 
 Session topology (see :func:`mesh_config_for`): zenoh >= 1.9 peers do not relay, so in peer mode
 each agent connects directly to every agent it watches (agent index i listens on
@@ -419,6 +420,7 @@ class Mesh:
         self._token: Any = None
         self._alive_sub: Any = None
         self._cmd_sub: Any = None
+        self._doctor: Any = None
         try:
             self._session = zenoh.open(cfg.zenoh_config())
         except zenoh.ZError as exc:
@@ -674,6 +676,17 @@ class Mesh:
         """Names ("start", "land", "abort") of the commands received since the last poll."""
         return [c.name for c in self.poll_command_messages()]
 
+    # ---- preflight ----------------------------------------------------------------------
+
+    def serve_doctor(self, info: Any) -> None:
+        """Answer ``companion doctor`` on ``<base>/agent/<id>/doctor`` with ``info`` (a
+        :class:`companion.mesh.doctor.DoctorInfo`) until :meth:`close`. Once; agents only."""
+        if self._doctor is not None or not self.agent_id or not self._check_usable():
+            return
+        from companion.mesh.doctor import declare_doctor_queryable
+
+        self._doctor = declare_doctor_queryable(self._session, self.cfg.base_key, info)
+
     # ---- shutdown -----------------------------------------------------------------------
 
     @property
@@ -689,7 +702,7 @@ class Mesh:
             self._closed = True
         if os.getpid() != self._pid:
             return  # a forked child must not touch the parent's session
-        items = [*self._subs, self._alive_sub, self._cmd_sub, self._token, self._pub]
+        items = [*self._subs, self._alive_sub, self._cmd_sub, self._doctor, self._token, self._pub]
         for obj in items:
             if obj is None:
                 continue

@@ -5,7 +5,8 @@ One certificate authority (CA) per fleet signs one certificate per agent (common
 with mutual authentication: a node without a certificate signed by the fleet CA cannot open a
 link. On top, every session enforces an access-control list on what it *receives* (ingress):
 the identity ``agent-<i>`` may publish only ``<base>/agent/<i>/**`` and declare only the
-liveliness token ``<base>/alive/<i>``; only an operator identity may publish ``<base>/cmd``.
+liveliness token ``<base>/alive/<i>`` (and answer the preflight doctor on
+``<base>/agent/<i>/doctor``); only an operator identity may publish ``<base>/cmd``.
 Samples that break the rule are dropped by the receiving Zenoh session before any callback
 (an agent never trusts the sender's own configuration). Which side enforces what, as measured
 (tests/test_mesh_secure.py): ``egress`` rules run in the *sending* session, so they only bind
@@ -157,7 +158,10 @@ def access_control_config(
     Default deny. Ingress (what this session accepts from a remote identity): ``agent-<i>``
     may put/delete ``<base>/agent/<i>/**`` and declare the token ``<base>/alive/<i>``; an
     operator may put ``<base>/cmd``; every fleet identity may subscribe / watch liveliness
-    under ``<base>/**``. Egress (what this session sends) is allowed to every fleet identity.
+    under ``<base>/**``; every fleet identity may query ``<base>/agent/*/doctor`` and only
+    ``agent-<i>`` declare that queryable and reply on ``<base>/agent/<i>/doctor``
+    (``companion doctor``, :mod:`companion.mesh.doctor`). Egress (what this session sends) is
+    allowed to every fleet identity.
     """
     ops = [check_identity_name(o) for o in operators]
     every = [agent_name(i) for i in agent_ids] + ops
@@ -177,6 +181,13 @@ def access_control_config(
             "key_exprs": [f"{base_key}/**"],
         },
         {
+            "id": "doctor-query",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["query"],
+            "key_exprs": [f"{base_key}/agent/*/doctor"],
+        },
+        {
             "id": "cmd",
             "permission": "allow",
             "flows": ["ingress"],
@@ -189,7 +200,7 @@ def access_control_config(
         {"id": "operators", "cert_common_names": ops},
     ]
     policies: list[dict[str, Any]] = [
-        {"id": "fleet", "rules": ["egress", "watch"], "subjects": ["fleet"]},
+        {"id": "fleet", "rules": ["egress", "watch", "doctor-query"], "subjects": ["fleet"]},
         {"id": "operators", "rules": ["cmd"], "subjects": ["operators"]},
     ]
     for i in agent_ids:
@@ -205,6 +216,15 @@ def access_control_config(
         )
         rules.append(
             {
+                "id": f"doctor-{i}",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["declare_queryable", "reply"],
+                "key_exprs": [f"{base_key}/agent/{i}/doctor"],
+            }
+        )
+        rules.append(
+            {
                 "id": f"alive-{i}",
                 "permission": "allow",
                 "flows": ["ingress"],
@@ -213,7 +233,9 @@ def access_control_config(
             }
         )
         subjects.append({"id": name, "cert_common_names": [name]})
-        policies.append({"id": name, "rules": [f"own-{i}", f"alive-{i}"], "subjects": [name]})
+        policies.append(
+            {"id": name, "rules": [f"own-{i}", f"alive-{i}", f"doctor-{i}"], "subjects": [name]}
+        )
     return {
         "enabled": True,
         "default_permission": "deny",
