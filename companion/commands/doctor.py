@@ -95,6 +95,7 @@ def handle(args: argparse.Namespace) -> int:
     from companion.mesh.mesh import install_signal_handlers
 
     install_signal_handlers()
+    t0 = time.monotonic()
     try:
         checks = run_doctor(mission, args.agent, url, timeout, peer_timeout, linger, port,
                             args.sysid)
@@ -106,7 +107,7 @@ def handle(args: argparse.Namespace) -> int:
     n = {s: sum(1 for c in checks if c.status == s) for s in Status}
     verdict = worst(checks)
     summary = (f"doctor: agent {args.agent}: {n[Status.PASS]} pass, {n[Status.WARN]} warn, "
-               f"{n[Status.FAIL]} fail: ")
+               f"{n[Status.FAIL]} fail in {time.monotonic() - t0:.1f} s: ")
     if verdict == Status.FAIL:
         print(summary + "NOT ready to arm; fix the FAIL lines")
         return 1

@@ -112,7 +112,9 @@ def query_peer(session: zenoh.Session, base_key: str, peer_id: int, own_id: int,
         payload = json.dumps({"v": DOCTOR_PROTOCOL, "from": own_id, "t0_ns": t0}).encode()
         got = False
         try:
-            for reply in session.get(key, payload=payload, timeout=min(1.0, left)):
+            # no consolidation: every answer counts (two answers for one agent are both seen)
+            for reply in session.get(key, payload=payload, timeout=min(1.0, left),
+                                     consolidation=zenoh.ConsolidationMode.NONE):
                 m3 = time.monotonic_ns()
                 if reply.ok is None:
                     continue
