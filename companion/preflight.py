@@ -116,7 +116,7 @@ REQUIRED_PARAMS: dict[str, tuple[ParamRule, ...]] = {
             why="the GCS failsafe watches this system id: the companion's MAVSDK id is 1",
         ),
         ParamRule(
-            "GUID_TIMEOUT", 1.0, low=0.1, high=1.0, failsafe=False,
+            "GUID_TIMEOUT", 1.0, low=0.5, high=1.0, failsafe=False,
             why="GUIDED stops after this long without a target (default 3 s on the last "
             "acceleration)",
         ),
