@@ -44,9 +44,15 @@ def _mission(folder: Path, n: int, base_port: int, *, name: str = "doctor-test",
     return path
 
 
-def _vehicle(spawn, instance: int, *params: str) -> subprocess.Popen:
-    return spawn("sim-bridge", "vehicle", "--instance", str(instance), "--gcs-port", "0",
-                 "--timing", "fast", *params)
+def _vehicle(spawn, folder: Path, instance: int, *params: str,
+             timing: str = "fast") -> subprocess.Popen:
+    """Start emulator ``instance`` and wait (bounded) until it says it is bound."""
+    log = folder / f"vehicle{instance}.out"
+    with log.open("w") as f:
+        proc = spawn("sim-bridge", "vehicle", "--instance", str(instance), "--gcs-port", "0",
+                     "--timing", timing, *params, stdout=f)
+    assert _wait_for(log, "ready", 120.0), f"emulator {instance} did not start"
+    return proc
 
 
 def _doctor(mission: Path, agent: int, *extra: str, timeout: float = 150.0):
@@ -140,8 +146,8 @@ def test_secure_mesh_lets_agents_answer_doctors_and_no_one_answer_for_another(
 def test_doctor_passes_with_the_peer_companion_running(tmp_path: Path, spawn) -> None:
     """Both vehicles with the deployment parameters; agent 2's `companion run` answers."""
     m = _mission(tmp_path, 2, 19400)
-    _vehicle(spawn, 10, *FAILSAFE)
-    _vehicle(spawn, 11, *FAILSAFE)
+    _vehicle(spawn, tmp_path, 10, *FAILSAFE)
+    _vehicle(spawn, tmp_path, 11, *FAILSAFE)
     peer = spawn("companion", "run", str(m), "--agent", "2", "--log", str(tmp_path))
     try:
         # its mesh (and the doctor queryable) is open once it logs its MAVLink connection
@@ -173,7 +179,7 @@ def test_doctor_fails_on_a_wrong_parameter_another_mission_version_and_a_missing
     runs nothing."""
     m = _mission(tmp_path, 3, 19420)
     other = _mission(tmp_path, 3, 19420, extra="hold_s = 9.0\n", file="other.toml")
-    _vehicle(spawn, 10, "--param", "COM_OF_LOSS_T=1.0")
+    _vehicle(spawn, tmp_path, 10, "--param", "COM_OF_LOSS_T=1.0")
     out2 = tmp_path / "peer2.out"
     with out2.open("w") as f:
         peer = spawn("companion", "doctor", str(other), "--agent", "2", "--timeout", "0.5",
@@ -194,3 +200,35 @@ def test_doctor_fails_on_a_wrong_parameter_another_mission_version_and_a_missing
     assert lines["peer 2"].startswith("FAIL") and "another version" in lines["peer 2"], out
     assert lines["peer 3"].startswith("FAIL") and "no answer" in lines["peer 3"], out
     assert "NOT ready to arm" in r.stdout.splitlines()[-1]
+
+
+@pytest.mark.slow
+def test_doctor_on_an_ardupilot_still_aligning(tmp_path: Path, spawn) -> None:
+    """ArduCopter with the deployment failsafe, in its real start-up timing: its EKF3 sets the
+    origin ~41 s after boot, so right after boot there is no EKF origin and no home yet
+    (FAIL, exit 1); GUID_TIMEOUT at its default 3 s is only a warning."""
+    m = _mission(tmp_path, 2, 19446)
+    m.write_text(m.read_text().replace("[transport]\n",
+                                       '[vehicle]\nautopilot = "ardupilot"\n\n[transport]\n'))
+    # the doctor first (it waits up to 90 s for the HEARTBEAT, then 5 s for the answers), then
+    # the vehicle: the doctor hears it from its boot, before the origin is set
+    doc_out = tmp_path / "doctor.out"
+    with doc_out.open("w") as f:
+        doc = spawn("companion", "doctor", str(m), "--agent", "1", "--sysid", "11",
+                    "--heartbeat-timeout", "90", "--timeout", "5", "--peer-timeout", "1",
+                    "--linger", "0", stdout=f)
+    _vehicle(spawn, tmp_path, 10, "--autopilot", "ardupilot", "--param", "FS_GCS_ENABLE=5",
+             "--param", "SYSID_MYGCS=1", timing="real")
+    rc = doc.wait(timeout=180)
+    stdout = doc_out.read_text()
+    out = stdout + doc.stderr.read()
+    assert rc == 1, out
+    lines = _lines(stdout)
+    assert lines["autopilot"].startswith("PASS") and "ardupilot" in lines["autopilot"], out
+    assert "ardupilot 4.5.0" in lines["firmware"] and lines["firmware"].startswith("PASS"), out
+    for name in ("FS_GCS_ENABLE", "FS_GCS_TIMEOUT", "SYSID_MYGCS"):
+        assert lines[f"param {name}"].startswith("PASS"), (name, out)
+    guid = lines["param GUID_TIMEOUT"]
+    assert guid.startswith("WARN") and "set GUID_TIMEOUT = 1" in guid, out
+    assert lines["ekf origin"].startswith("FAIL"), out
+    assert lines["home"].startswith("FAIL") and "no HOME_POSITION" in lines["home"], out

@@ -8,8 +8,8 @@ after) it answers the other drones' doctors itself.
 
 Exit status: 0 when no check failed (warnings allowed: flyable, but read them), 1 when any check
 failed (do not arm), 2 on bad input (mission file, options). Every wait is bounded: the MAVLink
-probe by ``--timeout`` (HEARTBEAT, then the answers), the peers by ``--peer-timeout`` (in
-parallel with the probe).
+probe by ``--timeout`` (the HEARTBEAT, or ``--heartbeat-timeout``; then the answers), the peers
+by ``--peer-timeout`` (in parallel with the probe).
 """
 
 from __future__ import annotations
@@ -43,6 +43,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     p.add_argument("--timeout", type=float, default=5.0, metavar="S",
                    help="wait for the HEARTBEAT, then for the autopilot's answers (s; default 5)")
+    p.add_argument("--heartbeat-timeout", type=float, default=None, metavar="S",
+                   help="wait this long for the first HEARTBEAT (s; default: --timeout), e.g. "
+                   "while the autopilot boots")
     p.add_argument("--peer-timeout", type=float, default=5.0, metavar="S",
                    help="wait for each peer's answer over Zenoh (s; default 5)")
     p.add_argument("--linger", type=float, default=3.0, metavar="S",
@@ -76,6 +79,8 @@ def handle(args: argparse.Namespace) -> int:
     timeout = _bounded("timeout", args.timeout, 0.1, 600.0)
     peer_timeout = _bounded("peer-timeout", args.peer_timeout, 0.1, 600.0)
     linger = _bounded("linger", args.linger, 0.0, 3600.0)
+    hb_timeout = timeout if args.heartbeat_timeout is None else _bounded(
+        "heartbeat-timeout", args.heartbeat_timeout, 0.1, 600.0)
     if not 0 <= args.sysid <= 255:
         raise UserError(f"--sysid: {args.sysid} out of range; use 1..255 (0 = any)")
     url = args.mavlink or mission.mavlink_url(index)
@@ -98,7 +103,7 @@ def handle(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     try:
         checks = run_doctor(mission, args.agent, url, timeout, peer_timeout, linger, port,
-                            args.sysid)
+                            args.sysid, hb_timeout)
     except KeyboardInterrupt:
         print("companion doctor: interrupted", file=sys.stderr)
         return 1
@@ -117,9 +122,11 @@ def handle(args: argparse.Namespace) -> int:
 
 
 def run_doctor(mission: Any, agent_id: int, url: str, timeout_s: float, peer_timeout_s: float,
-               linger_s: float, base_port: int | None = None, sysid: int = 0) -> list[Any]:
+               linger_s: float, base_port: int | None = None, sysid: int = 0,
+               heartbeat_timeout_s: float | None = None) -> list[Any]:
     """Run every check of agent ``agent_id``, printing each line as it is known; returns the
-    :class:`companion.preflight.Check` list."""
+    :class:`companion.preflight.Check` list. ``heartbeat_timeout_s``: the wait for the first
+    HEARTBEAT (default ``timeout_s``, which then bounds the wait for the answers)."""
     import zenoh
 
     from companion import preflight as pf
@@ -158,7 +165,8 @@ def run_doctor(mission: Any, agent_id: int, url: str, timeout_s: float, peer_tim
             threads = [threading.Thread(target=ask, args=(p,), daemon=True) for p in peers]
             for t in threads:
                 t.start()
-        for c in _vehicle_checks(mission, agent_id, url, timeout_s, sysid):
+        hb = timeout_s if heartbeat_timeout_s is None else heartbeat_timeout_s
+        for c in _vehicle_checks(mission, agent_id, url, timeout_s, sysid, hb):
             emit(c)
         for t in threads:
             t.join(peer_timeout_s + 2.0)
@@ -185,19 +193,21 @@ def run_doctor(mission: Any, agent_id: int, url: str, timeout_s: float, peer_tim
 
 
 def _vehicle_checks(mission: Any, agent_id: int, url: str, timeout_s: float,
-                    sysid: int) -> list[Any]:
+                    sysid: int, heartbeat_timeout_s: float) -> list[Any]:
     from companion import preflight as pf
     from companion.vehicle.frames import geodetic_to_enu
     from companion.vehicle.probe import probe_vehicle
 
     names = sorted({r.name for rules in pf.REQUIRED_PARAMS.values() for r in rules})
     try:
-        facts = probe_vehicle(url, names, timeout_s, sysid=sysid)
+        facts = probe_vehicle(url, names, timeout_s, sysid=sysid,
+                              heartbeat_timeout_s=heartbeat_timeout_s)
     except OSError as exc:
         return [pf.Check("link", pf.Status.FAIL,
                          f"cannot open {url}: {exc.strerror or exc}; is `companion run` or "
                          "another program using it? check the device / port")]
-    out = pf.check_link(facts.heartbeat, url, timeout_s, expected=mission.vehicle.autopilot)
+    out = pf.check_link(facts.heartbeat, url, heartbeat_timeout_s,
+                        expected=mission.vehicle.autopilot)
     if facts.heartbeat is None:
         return out
     flavour = pf.flavour_of(facts.heartbeat["autopilot"])

@@ -72,11 +72,11 @@ def param_value(raw: float, ptype: int, px4: bool) -> float:
 
 
 def probe_vehicle(url: str, param_names: Sequence[str], timeout_s: float = 5.0,
-                  sysid: int = 0) -> VehicleFacts:
+                  sysid: int = 0, heartbeat_timeout_s: float | None = None) -> VehicleFacts:
     """Probe the autopilot at ``url`` (the companion's URL forms): system ``sysid`` (0 = the
-    first autopilot heard). Waits up to ``timeout_s`` for the HEARTBEAT, then up to
-    ``timeout_s`` more for the answers. Raises OSError if the URL cannot be opened (port in
-    use, no device)."""
+    first autopilot heard). Waits up to ``heartbeat_timeout_s`` (default ``timeout_s``) for the
+    HEARTBEAT, then up to ``timeout_s`` more for the answers. Raises OSError if the URL cannot
+    be opened (port in use, no device)."""
     from pymavlink import mavutil
 
     conn_str, baud = _connection_string(url)
@@ -88,7 +88,7 @@ def probe_vehicle(url: str, param_names: Sequence[str], timeout_s: float = 5.0,
     facts = VehicleFacts()
     try:
         t0 = time.monotonic()
-        deadline = t0 + timeout_s
+        deadline = t0 + (timeout_s if heartbeat_timeout_s is None else heartbeat_timeout_s)
         while time.monotonic() < deadline:
             m = conn.recv_match(type="HEARTBEAT", blocking=True,
                                 timeout=max(0.01, deadline - time.monotonic()))
