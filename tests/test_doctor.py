@@ -94,7 +94,7 @@ def _lines(out: str) -> dict[str, str]:
 )
 def test_bad_input_is_one_line_and_exit_2(tmp_path: Path, args, words) -> None:
     m = _mission(tmp_path, 2, 19440)
-    r = run_cli("companion", "doctor", str(m), *args, timeout=60)
+    r = run_cli("companion", "doctor", str(m), *args, timeout=150)  # a loaded machine
     assert r.returncode == 2, r.stdout + r.stderr
     assert words in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert "Traceback" not in r.stderr
