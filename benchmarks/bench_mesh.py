@@ -54,6 +54,9 @@ def worker(args: argparse.Namespace) -> None:
     from companion.status import Health, Phase
 
     install_signal_handlers()
+    import companion.mesh.mesh as mesh_mod
+
+    mesh_mod.STATE_EXPRESS = args.state_express == "on"
     if args.switch_interval_ms > 0:
         sys.setswitchinterval(args.switch_interval_ms / 1e3)
     n, i = args.agents, args.index
@@ -286,6 +289,9 @@ def main() -> int:
     ap.add_argument("--keys", default="", help=argparse.SUPPRESS)
     ap.add_argument("--open-cost", action="store_true",
                     help="measure the session open time, plain vs secure, 4/200/1000 agents")
+    ap.add_argument("--state-express", choices=("on", "off"), default="off",
+                    help="the own-state publisher's Zenoh express flag (default off, as the "
+                    "companion: companion.mesh.mesh.STATE_EXPRESS)")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--index", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--start-at", type=float, default=0.0, help=argparse.SUPPRESS)
@@ -316,7 +322,7 @@ def main() -> int:
              "--rate", str(args.rate), "--duration", str(args.duration), "--warmup",
              str(args.warmup), "--base-port", str(args.base_port), "--start-at", str(start_at),
              "--busy-ms", str(args.busy_ms), "--switch-interval-ms", str(args.switch_interval_ms),
-             *keys],
+             "--state-express", args.state_express, *keys],
             stdout=subprocess.PIPE, text=True, env=env,
         )
         for i in range(args.agents)
@@ -343,7 +349,8 @@ def main() -> int:
     print(f"bench_mesh: {args.agents} agents (processes), {args.rate:g} Hz, {args.duration:g} s, "
           f"peer full mesh on loopback ({'mTLS + access control' if args.secure else 'plain tcp'}),"
           f" callback -> locked table, busy {args.busy_ms:g} ms/tick, "
-          f"switch interval {args.switch_interval_ms or 5:g} ms")
+          f"switch interval {args.switch_interval_ms or 5:g} ms, state express "
+          f"{args.state_express}")
     print(f"  deliveries recorded {len(lat)} (expected ~{expected:.0f})")
     print(f"  publish-to-table latency us: p50 {_pct(lat, 50):.0f}  p90 {_pct(lat, 90):.0f}  "
           f"p99 {_pct(lat, 99):.0f}  max {max(lat):.0f}")

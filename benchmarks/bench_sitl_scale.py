@@ -4,7 +4,10 @@ For each agent count N it writes a scaled mission (the N points of a regular tet
 edge 2 m, nearest to the first tetrahedron's centre; edges = lattice neighbours, volumes "auto";
 starts = the target shape lifted 3 m plus a 0.15 m random perturbation), runs
 ``sim-bridge fly`` on it, samples the CPU time of every process the run started (from
-``/proc/<pid>/stat``, PIDs from the run's ``pids.json``) and reads ``report.json``.
+``/proc/<pid>/stat``, PIDs from the run's ``pids.json``; a companion's child processes, if any,
+count as the companion's; a process hosting K companions counts once and its CPU is divided by
+K for the per-drone figure; per-thread CPU from ``/proc/<pid>/task``) and reads
+``report.json``.
 
 "Real time" means: every agent flew the formation phase (converged, or its whole duration) with
 no failsafe (link_lost, neighbour_lost, offboard_lost, stale setpoint), every agent's control loop
@@ -12,7 +15,7 @@ held >= 95 % of the nominal rate and every agent's neighbour-age p99 stayed unde
 ``success`` (the mission's own verdict: converged, landed) is reported next to it.
 
 Run:  python benchmarks/bench_sitl_scale.py --agents 4 8 12 16 [--vehicle-mode auto|one|per-agent]
-      [--rate-hz 50] [--vehicle-tick-hz HZ]
+      [--rate-hz 50] [--vehicle-tick-hz HZ] [--companions-per-process K]
 Loopback only. Default ports: emulator instances from 12, Zenoh ports from 17740.
 """
 
@@ -100,6 +103,44 @@ def cpu_s(pid: int) -> float | None:
         return None
 
 
+def children(pid: int) -> list[int]:
+    """Every descendant process of ``pid`` (from ``/proc/<pid>/task/*/children``)."""
+    out: list[int] = []
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tasks:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/children") as f:
+                kids = [int(x) for x in f.read().split()]
+        except (OSError, ValueError):
+            continue
+        for k in kids:
+            out += [k, *children(k)]
+    return out
+
+
+def thread_cpu(pid: int) -> dict[str, float]:
+    """CPU seconds of each thread of ``pid``, summed by thread name (``comm``)."""
+    out: dict[str, float] = {}
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tasks:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                raw = f.read()
+        except OSError:
+            continue
+        name = raw[raw.index("(") + 1:raw.rindex(")")]
+        name = "main" if tid == str(pid) else (name.rstrip("0123456789-_ ") or name)
+        fields = raw.rsplit(")", 1)[1].split()
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / CLK_TCK
+    return out
+
+
 def machine_busy() -> tuple[float, float]:
     """(busy jiffies, total jiffies) from /proc/stat."""
     with open("/proc/stat") as f:
@@ -123,6 +164,8 @@ def run_one(n: int, args: argparse.Namespace, work: Path) -> dict:
         cmd.append("--vehicle-per-process")
     if args.vehicle_tick_hz is not None:
         cmd += ["--vehicle-tick-hz", str(args.vehicle_tick_hz)]
+    if args.companions_per_process > 1:
+        cmd += ["--companions-per-process", str(args.companions_per_process)]
     load0 = os.getloadavg()[0]
     env = dict(os.environ, PYTHONPATH=str(REPO))
     b0, t0 = machine_busy()
@@ -131,15 +174,35 @@ def run_one(n: int, args: argparse.Namespace, work: Path) -> dict:
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
     cpu: dict[int, float] = {}
     roles: dict[int, str] = {}
+    hosted: dict[int, int] = {}  # process -> agents it flies
+    threads: dict[int, dict[str, float]] = {}  # companion process -> thread name -> CPU s
     while proc.poll() is None:
         try:
-            for p in json.loads((out / "pids.json").read_text())["processes"]:
-                c = cpu_s(p["pid"])
-                roles[p["pid"]] = p["role"]
-                if c is not None:
-                    cpu[p["pid"]] = c
+            procs = json.loads((out / "pids.json").read_text())["processes"]
         except (OSError, ValueError, KeyError):
-            pass
+            procs = []
+        seen: dict[int, int] = {}
+        for p in procs:
+            seen[p["pid"]] = seen.get(p["pid"], 0) + 1
+        for p in procs:
+            pid = p["pid"]
+            if pid in roles and roles[pid] != p["role"]:
+                continue
+            roles[pid] = p["role"]
+            hosted[pid] = seen[pid]
+            c = cpu_s(pid)
+            if c is not None:
+                cpu[pid] = c
+            if p["role"] == "companion":
+                tc = thread_cpu(pid)
+                if tc:
+                    threads[pid] = tc
+                for k in children(pid):  # a helper process of the companion, if any
+                    ck = cpu_s(k)
+                    if ck is not None:
+                        roles[k] = "companion_child"
+                        hosted[k] = seen[pid]
+                        cpu[k] = ck
         time.sleep(0.5)
     stdout, stderr = proc.communicate()
     wall = time.monotonic() - w0
@@ -156,6 +219,12 @@ def run_one(n: int, args: argparse.Namespace, work: Path) -> dict:
     for pid, c in cpu.items():
         by_role.setdefault(roles[pid], []).append(c)
     flight = rep.get("flight_duration_s") or wall
+    # CPU per drone: every companion process (and its children) divided by the agents it flies
+    comp_cpu = sum(c for pid, c in cpu.items() if roles[pid] in ("companion", "companion_child"))
+    by_thread: dict[str, float] = {}
+    for tc in threads.values():
+        for name, c in tc.items():
+            by_thread[name] = by_thread.get(name, 0.0) + c
     res = {
         "agents": n,
         "success": rep["success"],
@@ -170,8 +239,14 @@ def run_one(n: int, args: argparse.Namespace, work: Path) -> dict:
         "vehicles_in_one_process": rep.get("vehicles_in_one_process"),
         "convergence_time_s": rep.get("convergence_time_s"),
         "min_margin_m": rep.get("min_margin_m"),
+        "companions_per_process": args.companions_per_process,
         "cpu_per_process_pct": {
             role: round(100.0 * float(np.mean(v)) / flight, 1) for role, v in by_role.items()
+        },
+        "companion_cpu_per_drone_pct": round(100.0 * comp_cpu / flight / n, 2),
+        "companion_threads_per_drone_pct": {
+            k: round(100.0 * v / flight / n, 2)
+            for k, v in sorted(by_thread.items(), key=lambda kv: -kv[1])
         },
     }
     faults = sorted({
@@ -208,6 +283,9 @@ def main() -> int:
                     help="emulator processes: sim-bridge fly's automatic choice (one process "
                     "from 8 agents), one swarm process, or one process per agent")
     ap.add_argument("--vehicle-tick-hz", type=float, default=None)
+    ap.add_argument("--companions-per-process", type=int, default=1, metavar="K",
+                    help="sim-bridge fly --companions-per-process K (default 1: one process "
+                    "per drone)")
     ap.add_argument("--keep", type=Path, default=None, help="keep the runs in this directory")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_sitl_") as tmp:

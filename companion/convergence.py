@@ -93,17 +93,25 @@ def distance_tolerance_m(rule: ConvergenceRule, d_m: np.ndarray) -> np.ndarray:
     return np.maximum(rule.distance_tol_m, rule.distance_tol * np.abs(np.asarray(d_m, float)))
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of 3-vectors (..., 3), component by component (``np.cross`` costs ~2.5x more on
+    the few small arrays of one control step)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=-1)
+
+
 def volume_gradient_m2(q4_m: np.ndarray) -> np.ndarray:
     """g = max_k |d alpha / d q_k| (m^2) of ordered tuples ``q4_m`` (..., 4, 3) ENU m, with
     alpha = r_12 . (r_13 x r_14) / 6: one third of the tuple's largest face area. -> (...)."""
     q = np.asarray(q4_m, float)
     r2, r3, r4 = (q[..., k, :] - q[..., 0, :] for k in (1, 2, 3))
-    g2 = np.cross(r3, r4) / 6.0
-    g3 = np.cross(r4, r2) / 6.0
-    g4 = np.cross(r2, r3) / 6.0
+    g2 = cross3(r3, r4) / 6.0
+    g3 = cross3(r4, r2) / 6.0
+    g4 = cross3(r2, r3) / 6.0
     g1 = -(g2 + g3 + g4)
     grads = np.stack([g1, g2, g3, g4], axis=-2)
-    return np.max(np.linalg.norm(grads, axis=-1), axis=-1)
+    return np.sqrt(np.max(np.einsum("...k,...k->...", grads, grads), axis=-1))
 
 
 def volume_tolerance_m3(

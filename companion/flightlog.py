@@ -17,6 +17,7 @@ import os
 import time
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
+from enum import Enum
 from pathlib import Path
 from typing import IO, Any
 
@@ -50,12 +51,43 @@ def vec(v: Sequence[float] | np.ndarray | None) -> list[float | None] | None:
     return [_clean(float(x)) for x in np.asarray(v, dtype=float).reshape(-1)]
 
 
+_isfinite = math.isfinite
+
+
+def _fvec(v: Any) -> list[float | None] | None:
+    """:func:`vec` for the state line's hot path: a flat list of Python floats (None for a
+    non-finite entry), without the recursive :func:`_clean`."""
+    if v is None:
+        return None
+    xs = v.reshape(-1).tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
+    return [float(x) if _isfinite(x) else None for x in xs]
+
+
+def _fnum(v: Any) -> Any:
+    """A scalar for the state line: finite float/int as is (numpy -> Python), else None."""
+    if v is None or isinstance(v, bool):
+        return v
+    if isinstance(v, int | np.integer | np.bool_):
+        return _clean(v)  # IntEnum / IntFlag -> int, as _clean
+    if isinstance(v, float):
+        return v if _isfinite(v) else None
+    if isinstance(v, Enum):
+        return v.name
+    if isinstance(v, str):
+        return v
+    f = float(v)
+    return f if _isfinite(f) else None
+
+
 def percentile(values: Iterable[float], q: float) -> float | None:
     """The ``q``-th percentile (0..100) of the finite values, or None if there are none."""
     a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
     if a.size == 0:
         return None
     return float(np.percentile(a, q))
+
+
+_dumps = json.JSONEncoder(allow_nan=False, separators=(",", ":")).encode
 
 
 class FlightLog:
@@ -131,20 +163,37 @@ class FlightLog:
             ages = [a for a in nbr_age_ms.values() if a is not None]
             if ages:
                 self.nbr_age_ms.append(max(ages))
-        self.write(
-            {
+        if self._fh is None:
+            return
+        # The hot path (every 50 Hz step): the line built from plain Python values and encoded
+        # by the C JSON encoder directly, without the recursive _clean of write(); the same
+        # line (keys, order, values) as write() gives. Any other value type takes write().
+        try:
+            rec = {
+                "t": time.time(),
                 "type": "state",
                 "phase": phase,
-                "pos": vec(pos),
-                "vel": vec(vel),
-                "u": vec(u),
-                "min_margin_m": min_margin_m,
-                "nbr_age_ms": {str(k): v for k, v in nbr_age_ms.items()},
-                "period_ms": period_ms,
-                "compute_ms": compute_ms,
-                **extra,
+                "pos": _fvec(pos),
+                "vel": _fvec(vel),
+                "u": _fvec(u),
+                "min_margin_m": _fnum(min_margin_m),
+                "nbr_age_ms": {str(k): _fnum(v) for k, v in nbr_age_ms.items()},
+                "period_ms": _fnum(period_ms),
+                "compute_ms": _fnum(compute_ms),
             }
-        )
+            for k, v in extra.items():
+                rec[k] = _fnum(v) if not isinstance(v, list | tuple | dict | np.ndarray) \
+                    else _clean(v)
+            line = _dumps(rec) + "\n"
+        except (TypeError, ValueError):
+            self.write({"type": "state", "phase": phase, "pos": vec(pos), "vel": vec(vel),
+                        "u": vec(u), "min_margin_m": min_margin_m,
+                        "nbr_age_ms": {str(k): v for k, v in nbr_age_ms.items()},
+                        "period_ms": period_ms, "compute_ms": compute_ms, **extra})
+            return
+        self._fh.write(line)
+        self._fh.flush()
+        self.lines += 1
 
     def sync(self) -> None:
         """Flush and fsync the file: what was written survives a power cut or a kernel crash."""

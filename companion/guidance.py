@@ -136,26 +136,24 @@ def own_errors(
 
     Returns (r - d (E_i,) m, d (E_i,) m, alpha - alpha* (L_i,) m^3, alpha* (L_i,) m^3,
     g (L_i,) m^2 = max_k |d alpha / d q_k|); unknown positions give NaN errors."""
-    from companion.convergence import volume_gradient_m2
+    from companion.convergence import cross3, volume_gradient_m2
 
     rel = np.array(rel_pos_m, float)
     rel[i] = 0.0
-    d_err, d_des = [], []
-    for e, (a, b) in enumerate(spec.edges):
-        if i not in (a, b):
-            continue
-        j = b if a == i else a
-        d = float(spec.distances_m[e])
-        d_err.append(float(np.linalg.norm(rel[j])) - d)
-        d_des.append(d)
-    v_err, v_des, grad = [], [], []
-    for s in spec.tuples_of(i):
-        q = rel[spec.volumes[s]]
-        target = float(spec.volumes_m3[s])
-        v_err.append(signed_volume(q) - target)
-        v_des.append(target)
-        grad.append(float(volume_gradient_m2(q)))
-    return tuple(np.array(x, float) for x in (d_err, d_des, v_err, v_des, grad))  # type: ignore
+    edges = np.asarray(spec.edges, dtype=int).reshape(-1, 2)
+    own = np.flatnonzero((edges == i).any(axis=1))  # agent i's edges, in the spec's order
+    d_des = np.asarray(spec.distances_m, float)[own]
+    other = edges[own].sum(axis=1) - i  # the other end of each
+    d_err = np.sqrt(np.einsum("ek,ek->e", rel[other], rel[other])) - d_des
+    tuples = spec.tuples_of(i)
+    if len(tuples) == 0:
+        return d_err, d_des, np.zeros(0), np.zeros(0), np.zeros(0)
+    # every tuple of agent i at once (L, 4, 3): one batched volume and gradient, not L calls
+    q = rel[np.asarray(spec.volumes, dtype=int)[tuples]]
+    v_des = np.asarray(spec.volumes_m3, float)[tuples]
+    r2, r3, r4 = q[:, 1] - q[:, 0], q[:, 2] - q[:, 0], q[:, 3] - q[:, 0]
+    v_err = np.einsum("lk,lk->l", r2, cross3(r3, r4)) / 6.0 - v_des
+    return d_err, d_des, v_err, v_des, np.asarray(volume_gradient_m2(q), float)
 
 
 def own_convergence(
@@ -166,6 +164,7 @@ def own_convergence(
     volume_tol: float,
     distance_tol_m: float = 0.0,
     volume_tol_m: float = 0.0,
+    errors: tuple[np.ndarray, ...] | None = None,
 ) -> tuple[bool, float, float]:
     """Whether agent i's own edges and volume tuples are within tolerance (one sample).
 
@@ -174,10 +173,12 @@ def own_convergence(
     is within tolerance if | |r_ij| - d_ij | <= max(distance_tol_m, distance_tol * d_ij); a
     tuple containing i if |alpha - alpha*| <= max(volume_tol_m * g, volume_tol * |alpha*|) and
     sign(alpha) = sign(alpha*). Unknown rows (NaN) make it not converged. (The agent loop
-    judges the time-filtered errors with :class:`companion.convergence.ConvergenceTracker`.)"""
+    judges the time-filtered errors with :class:`companion.convergence.ConvergenceTracker`.)
+    ``errors``: :func:`own_errors` of the same view if already computed (the step computes it
+    once for this and for the tracker)."""
     from companion.convergence import ConvergenceRule, within
 
-    e, d, v, a, g = own_errors(spec, i, rel_pos_m)
+    e, d, v, a, g = own_errors(spec, i, rel_pos_m) if errors is None else errors
     if not np.all(np.isfinite(e)):
         return False, math.inf, math.inf
     d_rel = float(np.max(np.abs(e) / d)) if e.size else 0.0

@@ -483,10 +483,12 @@ def decide(cfg: StepConfig, state: StepState, obs: Observation) -> Decision:
     conv_d = conv_v = None
     own_conv = False
     if rel is not None and state.phase in (Phase.FORMATION, Phase.HOLD):
+        errs = guidance.own_errors(cfg.spec, cfg.index, rel)
         _, conv_d, conv_v = guidance.own_convergence(
-            cfg.spec, cfg.index, rel, cfg.converged_distance_tol, cfg.converged_volume_tol
+            cfg.spec, cfg.index, rel, cfg.converged_distance_tol, cfg.converged_volume_tol,
+            errors=errs,
         )
-        own_conv = state.convergence.update(t0, *guidance.own_errors(cfg.spec, cfg.index, rel))
+        own_conv = state.convergence.update(t0, *errs)
     else:
         state.convergence.reset()
     if own_conv:

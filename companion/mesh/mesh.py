@@ -70,6 +70,12 @@ from companion.status import Health, Phase
 
 _FORBIDDEN_KEY_CHARS = set("/*$?#")
 
+#: the own-state publisher's Zenoh ``express`` flag. Off: ``put()`` hands the sample to Zenoh's
+#: transmit thread, which batches it with whatever else is due (the TCP sends leave the control
+#: loop's thread, and so the GIL); on: one TCP send per subscriber on the caller's thread
+#: (docs/benchmarks.md, "Companion loop": the latency and CPU of both)
+STATE_EXPRESS = False
+
 
 class MeshError(UserError):
     """The Zenoh session could not be opened or used (one line: what failed and the fix)."""
@@ -450,7 +456,7 @@ class Mesh:
                 cfg.state_key(self.agent_id),
                 congestion_control=zenoh.CongestionControl.DROP,
                 priority=zenoh.Priority.REAL_TIME,
-                express=True,
+                express=STATE_EXPRESS,
             )
             self._token = s.liveliness().declare_token(cfg.alive_key(self.agent_id))
 
