@@ -289,8 +289,8 @@ def main() -> int:
     ap.add_argument("--keys", default="", help=argparse.SUPPRESS)
     ap.add_argument("--open-cost", action="store_true",
                     help="measure the session open time, plain vs secure, 4/200/1000 agents")
-    ap.add_argument("--state-express", choices=("on", "off"), default="off",
-                    help="the own-state publisher's Zenoh express flag (default off, as the "
+    ap.add_argument("--state-express", choices=("on", "off"), default="on",
+                    help="the own-state publisher's Zenoh express flag (default on, as the "
                     "companion: companion.mesh.mesh.STATE_EXPRESS)")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--index", type=int, default=0, help=argparse.SUPPRESS)

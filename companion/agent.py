@@ -173,6 +173,9 @@ class Agent:
         self._last_publish: Any = None
         self._summary_written = False
         self.on_signal = str(getattr(mission.phases, "on_signal", "hold"))
+        #: install the stop-signal handlers in run(); off when a host process flying several
+        #: agents (``sitl.host``, SITL only) dispatches the signals to each of its agents
+        self.handle_signals = True
 
     @property
     def phase(self) -> Phase:
@@ -260,10 +263,14 @@ class Agent:
             self._stop_signal = name  # the loop sees it at its next step
             return
         # a second signal: exit now (the hold / land request may be stuck on a dead link)
+        self.second_signal(name)
+        os._exit(1)
+
+    def second_signal(self, name: str) -> None:
+        """A second stop signal ``name``: log it and write the summary (the caller exits)."""
         self._event(LogEvent.SIGNAL, f"second signal {name}: exit at once")
         self._write_summary(False, f"stopped by {self._stop_signal}, then {name}: exit at once "
                                    f"in {self.phase.name}")
-        os._exit(1)
 
     def _write_summary(self, ok: bool, reason: str) -> None:
         if self._summary_written:
@@ -343,7 +350,7 @@ class Agent:
     async def run(self) -> int:
         """Fly the mission; returns 0 if completed, 1 on a mission failure."""
         loop = asyncio.get_running_loop()
-        for s in STOP_SIGNALS:
+        for s in STOP_SIGNALS if self.handle_signals else ():
             try:
                 loop.add_signal_handler(s, self._on_signal, s.name)
             except (ValueError, RuntimeError):  # not the main thread

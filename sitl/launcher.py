@@ -101,6 +101,7 @@ class FlyOptions:
     secure: bool = False  # --secure: mTLS + access control (keys made in DIR/keys if needed)
     keys_dir: Path | None = None  # the keys the companions get with --keys (set by fly)
     vehicle_args: dict[int, list[str]] = field(default_factory=dict)  # agent id -> extra args
+    companions_per_process: int = 1  # K > 1: K companions per OS process (sitl.host), SITL only
 
 
 @dataclass
@@ -115,6 +116,12 @@ class Child:
     started_t: float = field(default_factory=time.time)
     exit_code: int | None = None
     stopped_by_launcher: bool = False
+    #: the stem of its output files (``<stem>.stdout`` / ``.stderr``); None: the role's default
+    log_stem: str | None = None
+    #: a companion hosted with others in one process (``sitl.host``): its flight log, whose
+    #: summary line is the agent's exit (0 if ok, else 1) while the process flies the others
+    hosted_log: Path | None = None
+    hosted_with: tuple[int, ...] = ()  # every agent of that process
 
     @property
     def pid(self) -> int:
@@ -122,6 +129,11 @@ class Child:
 
     def poll(self) -> int | None:
         if self.exit_code is None:
+            if self.hosted_log is not None:
+                last = _last_json_line(self.hosted_log)
+                if last is not None and last.get("type") == "summary":
+                    self.exit_code = 0 if last.get("ok") is True else 1
+                    return self.exit_code
             code = self.proc.poll()
             if code is not None:
                 self.exit_code = code
@@ -305,6 +317,7 @@ class Launcher:
                     "cmd": c.cmd,
                     "exit_code": c.exit_code,
                     "stopped_by_launcher": c.stopped_by_launcher,
+                    **({"hosted_with": list(c.hosted_with)} if c.hosted_with else {}),
                 }
                 for c in self.children
             ],
@@ -359,6 +372,9 @@ class Launcher:
             self._start("vehicle", agent, cmd, f"vehicle_{agent}.log", f"vehicle_{agent}.log")
 
     def start_companions(self) -> None:
+        if self.opts.companions_per_process > 1:
+            self.start_hosted_companions(self.opts.companions_per_process)
+            return
         b = self.opts.instance_base
         for i, agent in enumerate(self.ids):
             cmd = [
@@ -378,6 +394,34 @@ class Launcher:
             # companions: on 2 cores, N simultaneous starts starve the first ones' links.
             if i + 1 < len(self.ids):
                 time.sleep(COMPANION_STAGGER_S)
+
+    def start_hosted_companions(self, k: int) -> None:
+        """``k`` companions per process (``python -m sitl.host``), agents in mission order; each
+        hosted agent is one ``companion`` entry of pids.json (the same pid, ``hosted_with``)."""
+        b = self.opts.instance_base
+        groups = [list(enumerate(self.ids))[g:g + k] for g in range(0, len(self.ids), k)]
+        for n, group in enumerate(groups, 1):
+            agents = tuple(a for _, a in group)
+            cmd = [self.opts.python, "-m", "sitl.host", str(self.opts.mission_path)]
+            for i, agent in group:
+                cmd += ["--agent", f"{agent}=udpin://127.0.0.1:{API_PORT_BASE + b + i}"]
+            cmd += ["--log", str(self.out_dir), "--response", self.response,
+                    "--autopilot", self.autopilot]  # fmt: skip
+            if self.opts.zenoh_base_port is not None:
+                cmd += ["--zenoh-base-port", str(self.opts.zenoh_base_port)]
+            if self.opts.keys_dir is not None:
+                cmd += ["--keys", str(self.opts.keys_dir)]
+            stem = f"companion_host{n}"
+            first = self._start("companion", agents[0], cmd, f"{stem}.stdout", f"{stem}.stderr")
+            first.log_stem, first.hosted_with = stem, agents
+            first.hosted_log = self.out_dir / f"agent_{agents[0]}.jsonl"
+            for agent in agents[1:]:  # the same process, one entry per agent
+                self.children.append(Child(
+                    "companion", agent, cmd, first.proc, log_stem=stem, hosted_with=agents,
+                    hosted_log=self.out_dir / f"agent_{agent}.jsonl"))
+            self.write_pids()
+            if n < len(groups):  # the host staggers its own agents; then the next process
+                time.sleep(COMPANION_STAGGER_S * len(agents))
 
     def wait_vehicles_ready(self, timeout_s: float) -> str | None:
         """Wait until every emulator process printed its "ready" line; the failure reason if
@@ -411,8 +455,12 @@ class Launcher:
         then SIGKILL anything left in the children's own process groups."""
         for group in (("companion",), ("vehicle", "swarm")):
             live = [c for c in self.children if c.role in group and c.poll() is None]
+            signalled: set[int] = set()  # one SIGTERM per process (a second one: exit at once)
             for c in live:
                 c.stopped_by_launcher = True
+                if c.pid in signalled:
+                    continue
+                signalled.add(c.pid)
                 with contextlib.suppress(ProcessLookupError):
                     c.proc.send_signal(signal.SIGTERM)
             deadline = time.monotonic() + STOP_GRACE_S
@@ -435,7 +483,7 @@ class Launcher:
     def stderr_tail(self, child: Child) -> str:
         """Last meaningful line of a child's stderr (or log), for a one-line reason."""
         name = (
-            f"companion_{child.agent}.stderr"
+            f"{child.log_stem or f'companion_{child.agent}'}.stderr"
             if child.role == "companion"
             else (f"vehicle_{child.agent}.log" if child.role == "vehicle" else "vehicles.log")
         )
@@ -607,6 +655,9 @@ def check_options(mission: Any, opts: FlyOptions) -> None:
     if opts.vehicle_args and opts.vehicles_in_one_process:
         raise UserError("--vehicle-args: needs one emulator process per vehicle; add "
                         "--vehicle-per-process")
+    if opts.companions_per_process < 1:
+        raise UserError(f"--companions-per-process {opts.companions_per_process}: use 1 (one "
+                        "process per drone, the default) or more")
     if opts.zenoh_base_port is not None and not 1024 <= opts.zenoh_base_port <= 65535 - n:
         raise UserError(
             f"--zenoh-base-port {opts.zenoh_base_port}: use a port in 1024..{65535 - n}"
@@ -782,6 +833,7 @@ def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
             "zenoh_base_port": opts.zenoh_base_port,
             "vehicles_in_one_process": opts.vehicles_in_one_process,
             "vehicle_tick_hz": opts.vehicle_tick_hz,
+            "companions_per_process": opts.companions_per_process,
             "launcher_reason": reason,
             "mesh_security": security,
         },

@@ -70,11 +70,12 @@ from companion.status import Health, Phase
 
 _FORBIDDEN_KEY_CHARS = set("/*$?#")
 
-#: the own-state publisher's Zenoh ``express`` flag. Off: ``put()`` hands the sample to Zenoh's
-#: transmit thread, which batches it with whatever else is due (the TCP sends leave the control
-#: loop's thread, and so the GIL); on: one TCP send per subscriber on the caller's thread
-#: (docs/benchmarks.md, "Companion loop": the latency and CPU of both)
-STATE_EXPRESS = False
+#: the own-state publisher's Zenoh ``express`` flag. On (kept): one TCP send per subscriber on
+#: the caller's thread; off: ``put()`` hands the sample to Zenoh's transmit thread, which
+#: batches it. Measured (docs/benchmarks.md, "Companion loop", `bench_mesh.py --state-express`):
+#: off does not make ``put()`` cheaper for the caller (~145 us either way: the binding's cost)
+#: and adds latency (p99 5 ms vs 1 ms), so it stays on
+STATE_EXPRESS = True
 
 
 class MeshError(UserError):

@@ -94,6 +94,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "repeatable), e.g. --vehicle-args '2=--link-loss 0.2 --link-fault-at usr1'; needs one "
         "emulator process per vehicle",
     )  # fmt: skip
+    p.add_argument(
+        "--companions-per-process", type=int, default=1, metavar="K",
+        help="SITL only: host K companions in one OS process (each agent keeps its own Zenoh "
+        "session and MAVLink link and learns about the others only through Zenoh); default 1, "
+        "one `companion run` process per drone, as deployed",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no live progress table")
     p.add_argument("--no-plots", action="store_true", help="write report.json only")
     p.set_defaults(func=run)
@@ -148,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
         plots=not args.no_plots,
         secure=args.secure,
         vehicle_args=vehicle_args,
+        companions_per_process=args.companions_per_process,
     )
     result = fly(opts, echo=lambda s: print(s, flush=True))
     for line in summary_lines(result.report, result.out_dir, result.plots):
