@@ -221,6 +221,14 @@ def run_one(n: int, args: argparse.Namespace, work: Path) -> dict:
     flight = rep.get("flight_duration_s") or wall
     # CPU per drone: every companion process (and its children) divided by the agents it flies
     comp_cpu = sum(c for pid, c in cpu.items() if roles[pid] in ("companion", "companion_child"))
+    steps = 0  # control steps every agent ran (the summary lines' "steps")
+    for k in range(1, n + 1):
+        try:
+            for line in (out / f"agent_{k}.jsonl").read_text().splitlines():
+                if '"type":"summary"' in line:
+                    steps += int(json.loads(line).get("steps") or 0)
+        except (OSError, ValueError):
+            pass
     by_thread: dict[str, float] = {}
     for tc in threads.values():
         for name, c in tc.items():
@@ -244,6 +252,11 @@ def run_one(n: int, args: argparse.Namespace, work: Path) -> dict:
             role: round(100.0 * float(np.mean(v)) / flight, 1) for role, v in by_role.items()
         },
         "companion_cpu_per_drone_pct": round(100.0 * comp_cpu / flight / n, 2),
+        # CPU per control step, all companion processes over all steps (start-up included):
+        # the work per step, less dependent on how long a starved run lasted than the % above;
+        # x rate / 10 = % of a core per drone at that rate
+        "companion_cpu_ms_per_step": round(1e3 * comp_cpu / steps, 3) if steps else None,
+        "companion_steps": steps,
         "companion_threads_per_drone_pct": {
             k: round(100.0 * v / flight / n, 2)
             for k, v in sorted(by_thread.items(), key=lambda kv: -kv[1])
