@@ -476,6 +476,7 @@ class Launcher:
         for c in self.children:  # grandchildren, if any, share the child's session/group
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(c.pid, signal.SIGKILL)
+            c._close()  # a hosted agent's exit came from its log: its process's files
         self.write_pids()
 
     # ------------------------------------------------------------------ watching
