@@ -112,6 +112,7 @@ class FlyOptions:
     # called on the launcher's thread at every progress tick of the flight (sitl.hosts' router
     # fault), never between a fork and an exec
     on_tick: Callable[[], None] | None = None
+    companions_per_process: int = 1  # K > 1: K companions per OS process (sitl.host), SITL only
 
 
 @dataclass
@@ -127,6 +128,12 @@ class Child:
     exit_code: int | None = None
     stopped_by_launcher: bool = False
     log_name: str = ""  # its output file in the run directory
+    #: the stem of its output files (``<stem>.stdout`` / ``.stderr``); None: the role's default
+    log_stem: str | None = None
+    #: a companion hosted with others in one process (``sitl.host``): its flight log, whose
+    #: summary line is the agent's exit (0 if ok, else 1) while the process flies the others
+    hosted_log: Path | None = None
+    hosted_with: tuple[int, ...] = ()  # every agent of that process
 
     @property
     def pid(self) -> int:
@@ -134,6 +141,11 @@ class Child:
 
     def poll(self) -> int | None:
         if self.exit_code is None:
+            if self.hosted_log is not None:
+                last = _last_json_line(self.hosted_log)
+                if last is not None and last.get("type") == "summary":
+                    self.exit_code = 0 if last.get("ok") is True else 1
+                    return self.exit_code
             code = self.proc.poll()
             if code is not None:
                 self.exit_code = code
@@ -317,6 +329,7 @@ class Launcher:
                     "cmd": c.cmd,
                     "exit_code": c.exit_code,
                     "stopped_by_launcher": c.stopped_by_launcher,
+                    **({"hosted_with": list(c.hosted_with)} if c.hosted_with else {}),
                 }
                 for c in self.children
             ],
@@ -388,6 +401,9 @@ class Launcher:
             self._start("vehicle", agent, cmd, f"vehicle_{agent}.log", f"vehicle_{agent}.log")
 
     def start_companions(self) -> None:
+        if self.opts.companions_per_process > 1:
+            self.start_hosted_companions(self.opts.companions_per_process)
+            return
         b = self.opts.instance_base
         for i, agent in enumerate(self.ids):
             mission_path = self.opts.agent_missions.get(agent, self.opts.mission_path)
@@ -409,6 +425,34 @@ class Launcher:
             # companions: on 2 cores, N simultaneous starts starve the first ones' links.
             if i + 1 < len(self.ids):
                 time.sleep(COMPANION_STAGGER_S)
+
+    def start_hosted_companions(self, k: int) -> None:
+        """``k`` companions per process (``python -m sitl.host``), agents in mission order; each
+        hosted agent is one ``companion`` entry of pids.json (the same pid, ``hosted_with``)."""
+        b = self.opts.instance_base
+        groups = [list(enumerate(self.ids))[g:g + k] for g in range(0, len(self.ids), k)]
+        for n, group in enumerate(groups, 1):
+            agents = tuple(a for _, a in group)
+            cmd = [self.opts.python, "-m", "sitl.host", str(self.opts.mission_path)]
+            for i, agent in group:
+                cmd += ["--agent", f"{agent}=udpin://127.0.0.1:{api_target_port(b + i)}"]
+            cmd += ["--log", str(self.out_dir), "--response", self.response,
+                    "--autopilot", self.autopilot]  # fmt: skip
+            if self.opts.zenoh_base_port is not None:
+                cmd += ["--zenoh-base-port", str(self.opts.zenoh_base_port)]
+            if self.opts.keys_dir is not None:
+                cmd += ["--keys", str(self.opts.keys_dir)]
+            stem = f"companion_host{n}"
+            first = self._start("companion", agents[0], cmd, f"{stem}.stdout", f"{stem}.stderr")
+            first.log_stem, first.hosted_with = stem, agents
+            first.hosted_log = self.out_dir / f"agent_{agents[0]}.jsonl"
+            for agent in agents[1:]:  # the same process, one entry per agent
+                self.children.append(Child(
+                    "companion", agent, cmd, first.proc, log_stem=stem, hosted_with=agents,
+                    hosted_log=self.out_dir / f"agent_{agent}.jsonl"))
+            self.write_pids()
+            if n < len(groups):  # the host staggers its own agents; then the next process
+                time.sleep(COMPANION_STAGGER_S * len(agents))
 
     def wait_vehicles_ready(self, timeout_s: float) -> str | None:
         """Wait until every emulator process printed its "ready" line; the failure reason if
@@ -438,8 +482,12 @@ class Launcher:
         then SIGKILL anything left in the children's own process groups."""
         for group in (("companion",), ("vehicle", "swarm")):
             live = [c for c in self.children if c.role in group and c.poll() is None]
+            signalled: set[int] = set()  # one SIGTERM per process (a second one: exit at once)
             for c in live:
                 c.stopped_by_launcher = True
+                if c.pid in signalled:
+                    continue
+                signalled.add(c.pid)
                 with contextlib.suppress(ProcessLookupError):
                     c.proc.send_signal(signal.SIGTERM)
             deadline = time.monotonic() + STOP_GRACE_S
@@ -455,6 +503,7 @@ class Launcher:
         for c in self.children:  # grandchildren, if any, share the child's session/group
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(c.pid, signal.SIGKILL)
+            c._close()  # a hosted agent's exit came from its log: its process's files
         self.write_pids()
 
     # ------------------------------------------------------------------ watching
@@ -462,7 +511,7 @@ class Launcher:
     def stderr_tail(self, child: Child) -> str:
         """Last meaningful line of a child's stderr (or log), for a one-line reason."""
         name = (
-            f"companion_{child.agent}.stderr"
+            f"{child.log_stem or f'companion_{child.agent}'}.stderr"
             if child.role == "companion"
             else (child.log_name or "vehicles.log")
         )
@@ -634,6 +683,9 @@ def check_options(mission: Any, opts: FlyOptions) -> None:
     if opts.vehicle_args and opts.vehicles_in_one_process:
         raise UserError("--vehicle-args: needs one emulator process per vehicle; add "
                         "--vehicle-per-process")
+    if opts.companions_per_process < 1:
+        raise UserError(f"--companions-per-process {opts.companions_per_process}: use 1 (one "
+                        "process per drone, the default) or more")
     if opts.zenoh_base_port is not None and not 1024 <= opts.zenoh_base_port <= 65535 - n:
         raise UserError(
             f"--zenoh-base-port {opts.zenoh_base_port}: use a port in 1024..{65535 - n}"
@@ -811,6 +863,7 @@ def fly(opts: FlyOptions, echo: Callable[[str], None] = print) -> FlyResult:
             "zenoh_base_port": opts.zenoh_base_port,
             "vehicles_in_one_process": opts.vehicles_in_one_process,
             "vehicle_tick_hz": opts.vehicle_tick_hz,
+            "companions_per_process": opts.companions_per_process,
             "launcher_reason": reason,
             "mesh_security": security,
         },

@@ -71,6 +71,13 @@ from companion.status import Health, Phase
 
 _FORBIDDEN_KEY_CHARS = set("/*$?#")
 
+#: the own-state publisher's Zenoh ``express`` flag. On (kept): one TCP send per subscriber on
+#: the caller's thread; off: ``put()`` hands the sample to Zenoh's transmit thread, which
+#: batches it. Measured (docs/benchmarks.md, "Companion loop", `bench_mesh.py --state-express`):
+#: off does not make ``put()`` cheaper for the caller (~145 us either way: the binding's cost)
+#: and adds latency (p99 5 ms vs 1 ms), so it stays on
+STATE_EXPRESS = True
+
 
 class MeshError(UserError):
     """The Zenoh session could not be opened or used (one line: what failed and the fix)."""
@@ -452,7 +459,7 @@ class Mesh:
                 cfg.state_key(self.agent_id),
                 congestion_control=zenoh.CongestionControl.DROP,
                 priority=zenoh.Priority.REAL_TIME,
-                express=True,
+                express=STATE_EXPRESS,
             )
             self._token = s.liveliness().declare_token(cfg.alive_key(self.agent_id))
 

@@ -106,6 +106,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="fault, with --hosts: SIGKILL the router of HOST (1..K) S seconds after every "
         "agent reached FORMATION",
     )  # fmt: skip
+    p.add_argument(
+        "--companions-per-process", type=int, default=1, metavar="K",
+        help="SITL only: host K companions in one OS process (each agent keeps its own Zenoh "
+        "session and MAVLink link and learns about the others only through Zenoh); default 1, "
+        "one `companion run` process per drone, as deployed",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no live progress table")
     p.add_argument("--no-plots", action="store_true", help="write report.json only")
     p.set_defaults(func=run)
@@ -174,8 +180,12 @@ def run(args: argparse.Namespace) -> int:
         plots=not args.no_plots,
         secure=args.secure,
         vehicle_args=vehicle_args,
+        companions_per_process=args.companions_per_process,
     )
     kill_at, kill_host = parse_kill_router(args.kill_router_at)
+    if args.hosts != 1 and args.companions_per_process != 1:
+        raise UserError("--hosts with --companions-per-process: not supported together; each "
+                        "namespaced host runs one companion process per drone (drop one option)")
     if args.hosts != 1 or kill_host is not None:
         from sitl.hosts import HostsOptions, fly_hosts, host_lines
 
