@@ -21,7 +21,8 @@ Design:
   is skipped unless 3 consecutive ones agree, e.g. an EKF reset). Before both are known, the
   position is the global one alone. Velocity: LOCAL_POSITION_NED's NED velocity, axis-swapped.
 - Link loss (:meth:`MavsdkLink.fault`): see ``_link_lost``: no valid telemetry AND no HEARTBEAT
-  for the link timeout, or no valid position for twice that; never MAVSDK's 3-missed-heartbeat
+  for the link timeout, or no valid position for twice that, silence counted only while this
+  process was running (its own stalls are not evidence); never MAVSDK's 3-missed-heartbeat
   disconnect (20 % packet loss trips that within minutes), which is only a link event.
 - Blocking MAVSDK requests (arm, takeoff, mode changes: up to 2-3 s inside MAVSDK) run in this
   link's own small thread pool and are bounded by ``asyncio.wait_for``.
@@ -38,6 +39,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TypeVar
@@ -92,6 +94,9 @@ _OFFSET_RESEED_M = 2.0  # offset jump that re-seeds the filter (EKF reset, new o
 _MAX_PAIR_SKEW_S = 0.2  # max receive-time gap between a local and a global sample to pair them
 _REJECT_REPORT_S = 5.0  # at most one "telemetry_rejected" link event per this many seconds
 _BLIND_FACTOR = 2.0  # no valid position for this many link timeouts = lost, heartbeats or not
+_OWN_GAP_S = 0.1  # a gap above this between two signs of life of this process is its own stall
+_OWN_GAP_NS = int(_OWN_GAP_S * 1e9)
+_BLACKOUT_KEEP_S = 30.0  # own stalls older than this are forgotten (longer than any bound)
 
 # Why 20 % packet loss cannot trip ``link_lost`` (the streams this link requests: LOCAL_POSITION_NED
 # 50 Hz, GLOBAL_POSITION_INT 5 Hz, ATTITUDE 5 Hz, HEARTBEAT 1 Hz, plus health/state streams):
@@ -101,7 +106,22 @@ _BLIND_FACTOR = 2.0  # no valid position for this many link timeouts = lost, hea
 # (100 local + 10 global samples): P <= 0.2^110 ~ 1e-77. Over a 1 h flight (180 000 window starts
 # at 50 Hz) the union bound gives P(false link_lost) <= 2e-37. Before the first offboard start
 # (3 s bound) it is smaller still. A dead link is declared within link_timeout_s (1 s) of its
-# last message in offboard, preflight_link_timeout_s (3 s) before.
+# last message in offboard, preflight_link_timeout_s (3 s) before, plus one check period, as
+# long as this process runs.
+#
+# Silence is counted on this process's own running time (``_note_alive``, ``_blackout_s``):
+# the watchdog thread (every 20 ms) and every ``fault()`` call are signs of life; a gap above
+# _OWN_GAP_S (0.1 s) between two of them is a stall of this process (CPU starvation, SIGSTOP,
+# a swap-in) and only its first 0.1 s counts as silence. Why: while the companion is not
+# scheduled the kernel keeps queueing the autopilot's datagrams in the socket buffer, and they
+# are delivered when it runs again; silence measured across its own stall says nothing about
+# the link. Bounds: (false alarm) a stall of this process, however long, adds at most 0.1 s to
+# any silence, so a false ``link_lost`` needs the autopilot itself silent for the bound minus
+# 0.1 s per own stall; (detection) a dead link is declared once its counted silence exceeds
+# the bound: within bound + one check period of wall time while the process runs on time,
+# later by the part of each own stall above 0.1 s (during which it cannot act anyway); a
+# process that runs 20 ms in every 170 ms still counts 0.12 s per 0.17 s, i.e. a 1 s bound
+# is met within 1.6 s. Tested in tests/test_vehicle_link_stall.py.
 
 
 class MavsdkLink:
@@ -168,6 +188,8 @@ class MavsdkLink:
         self._pos_rx_ns = 0  # newest accepted position sample (0 = none yet)
         self._hb_rx_ns = 0  # newest HEARTBEAT (MAVSDK reports mode and armed once per HEARTBEAT)
         self._reject_report_ns = 0  # time of the last "telemetry_rejected" event
+        self._alive_ns = 0  # newest sign of life of this process (watchdog tick or fault() call)
+        self._blackouts: deque[tuple[int, int]] = deque(maxlen=512)  # own stalls (start, end)
         self._rejects_unreported = 0
 
         # setpoint / offboard state
@@ -479,28 +501,70 @@ class MavsdkLink:
         agent calls ``hold()``, ``land()`` or ``start_offboard()``."""
         if self._system is None:
             return None
-        lost = self._link_lost(time.monotonic_ns())
+        now = time.monotonic_ns()
+        self._note_alive(now)
+        lost = self._link_lost(now)
         return lost if lost is not None else self._offboard_lost
 
     def _link_lost(self, now_ns: int) -> str | None:
-        """The link-loss rule (false-alarm bound at 20 % loss: see ``_BLIND_FACTOR``'s comment).
+        """The link-loss rule (false-alarm and detection bounds: see ``_BLIND_FACTOR``'s and
+        ``_OWN_GAP_S``'s comment).
 
         Lost if (a) neither a valid telemetry message nor a HEARTBEAT arrived for the bound
         (``link_timeout_s`` once offboard was started, ``preflight_link_timeout_s`` before): the
         link is dead; or (b) a position was accepted once but none for ``_BLIND_FACTOR`` times
-        the bound (the companion is blind: stream stopped, or every sample rejected)."""
+        the bound (the companion is blind: stream stopped, or every sample rejected). Silence
+        is counted on this process's running time: its own stalls (gaps above ``_OWN_GAP_S``
+        between signs of life, :meth:`_note_alive`) count only ``_OWN_GAP_S`` each."""
         bound = self.link_timeout_s if self._ever_offboard else self.preflight_link_timeout_s
-        tel = (now_ns - self._valid_rx_ns) * 1e-9
-        hb = (now_ns - self._hb_rx_ns) * 1e-9
+        tel = self._silence_s(self._valid_rx_ns, now_ns)
+        hb = self._silence_s(self._hb_rx_ns, now_ns)
         if tel > bound and hb > bound:
             return (
                 f"link_lost: no valid telemetry for {tel:.1f} s and no HEARTBEAT for {hb:.1f} s"
+                + self._stall_note(min(self._valid_rx_ns, self._hb_rx_ns), now_ns)
             )
         if self._pos_rx_ns:
-            pos = (now_ns - self._pos_rx_ns) * 1e-9
+            pos = self._silence_s(self._pos_rx_ns, now_ns)
             if pos > _BLIND_FACTOR * bound:
-                return f"link_lost: no valid position telemetry for {pos:.1f} s"
+                return (
+                    f"link_lost: no valid position telemetry for {pos:.1f} s"
+                    + self._stall_note(self._pos_rx_ns, now_ns)
+                )
         return None
+
+    def _note_alive(self, now_ns: int) -> None:
+        """Record a sign of life of this process at ``now_ns`` (monotonic ns): the watchdog
+        thread's tick or a ``fault()`` call. A gap above ``_OWN_GAP_S`` since the previous one
+        is this process's own stall: everything after its first ``_OWN_GAP_S`` is kept as a
+        blackout that ``_silence_s`` does not count."""
+        with self._lock:
+            prev = self._alive_ns
+            if now_ns <= prev:
+                return
+            self._alive_ns = now_ns
+            if prev and now_ns - prev > _OWN_GAP_NS:
+                self._blackouts.append((prev + _OWN_GAP_NS, now_ns))
+            horizon = now_ns - int(_BLACKOUT_KEEP_S * 1e9)
+            while self._blackouts and self._blackouts[0][1] < horizon:
+                self._blackouts.popleft()
+
+    def _blackout_s(self, since_ns: int, now_ns: int) -> float:
+        """Seconds of this process's own stalls (beyond their first ``_OWN_GAP_S``) within
+        [since_ns, now_ns]."""
+        with self._lock:
+            spans = list(self._blackouts)
+        ns = sum(max(0, min(b, now_ns) - max(a, since_ns)) for a, b in spans)
+        return ns * 1e-9
+
+    def _silence_s(self, rx_ns: int, now_ns: int) -> float:
+        """Silence since ``rx_ns`` in s, counted only while this process was running."""
+        return (now_ns - rx_ns) * 1e-9 - self._blackout_s(rx_ns, now_ns)
+
+    def _stall_note(self, since_ns: int, now_ns: int) -> str:
+        """``" (own stalls X s not counted)"`` for a loss message, or ``""`` if none."""
+        b = self._blackout_s(since_ns, now_ns)
+        return f" (own stalls {b:.1f} s not counted)" if b >= 0.05 else ""
 
     def events(self) -> list[str]:
         """Drain the link's events since the last call."""
@@ -678,6 +742,7 @@ class MavsdkLink:
     def _watchdog_run(self) -> None:
         stale_ns = int(self.stale_setpoint_s * 1e9)
         while not self._stop.wait(0.02):
+            self._note_alive(time.monotonic_ns())
             with self._lock:
                 sent = self._accel_sent_ns
                 active = self._offboard_active
