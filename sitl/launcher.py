@@ -57,7 +57,7 @@ VEHICLE_READY_TIMEOUT_S = 30.0  # emulators print "... ready" once bound
 COMPANION_STAGGER_S = 0.25  # delay between companion starts
 ONE_PROCESS_FROM_N = 8  # auto vehicle mode: one `sim-bridge swarm` process from this many agents
 SWARM_TICK_HZ = 100.0  # auto emulator tick in that mode (the 50 Hz streams still fit: 2 ticks)
-SWARM_NICE = -10  # best-effort scheduling boost of the swarm process (needs CAP_SYS_NICE)
+SWARM_NICE = -10  # best-effort scheduling boost of every emulator process (needs CAP_SYS_NICE)
 REPO_ROOT = Path(__file__).resolve().parent.parent
 #: the failsafe parameters a deployment sets so that a vehicle whose companion freezes or dies
 #: lands by itself (docs/architecture.md, "Faults"): PX4 COM_OBL_RC_ACT = 4 (Land on offboard
@@ -356,7 +356,9 @@ class Launcher:
             if self.opts.vehicle_tick_hz is not None:
                 cmd += ["--tick-hz", f"{self.opts.vehicle_tick_hz:g}"]
             cmd += self.opts.vehicle_args.get(agent, [])
-            self._start("vehicle", agent, cmd, f"vehicle_{agent}.log", f"vehicle_{agent}.log")
+            log = f"vehicle_{agent}.log"
+            child = self._start("vehicle", agent, cmd, log, log)
+            boost_priority(child.pid, SWARM_NICE)  # the physical world goes first, as the swarm
 
     def start_companions(self) -> None:
         b = self.opts.instance_base
