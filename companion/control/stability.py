@@ -24,7 +24,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from companion.formation.law import pair_force_jacobians, view_control_parts
+from companion.formation.law import (
+    pair_force_jacobians,
+    view_control_parts,
+    volume_term_jacobian,
+)
 from companion.formation.spec import FormationSpec, Gains
 
 #: the factors tried by :func:`schedule`, largest first
@@ -73,9 +77,9 @@ def stiffness_matrix(spec: FormationSpec, gains: Gains, h_m: float = 1e-6) -> np
 
 
 def _pairwise_stiffness(spec: FormationSpec, gains: Gains, h_m: float) -> np.ndarray:
-    """K assembled from the pair terms' 3 x 3 Jacobians (O(pairs)) plus the volume terms
-    differenced through the law on the tuples alone: the same K as :func:`_jacobian` (to
-    finite-difference rounding), for large formations."""
+    """K assembled from the pair terms' 3 x 3 Jacobians (O(pairs)) plus the volume terms'
+    (:func:`companion.formation.law.volume_term_jacobian`, O(tuples)): the same K as
+    :func:`_jacobian` (to finite-difference rounding), for large formations."""
     n = spec.n
     tgt = np.asarray(spec.target_enu_m, dtype=float)
     K4 = np.zeros((n, n, 3, 3))
@@ -84,9 +88,7 @@ def _pairwise_stiffness(spec: FormationSpec, gains: Gains, h_m: float) -> np.nda
         np.add.at(K4, (a, a), -J)
     K = K4.transpose(0, 2, 1, 3).reshape(3 * n, 3 * n)
     if len(spec.volumes) and gains.k_v != 0.0:
-        vol_only = replace(spec, edges=np.zeros((0, 2), int), distances_m=np.zeros(0),
-                           repulsion_range_m=np.zeros((n, n)))
-        K = K + _jacobian(vol_only, replace(gains, k_a=0.0, k_r=0.0), h_m, wrt="q")
+        K = K + volume_term_jacobian(spec, gains, tgt, "q", h_m)
     return K
 
 
@@ -95,11 +97,9 @@ def damping_matrix(spec: FormationSpec, gains: Gains, h_mps: float = 1e-6) -> np
     zero for the paper's law), 1/s."""
     if gains.volume_lead_s <= 0.0 or len(spec.volumes) == 0 or gains.k_v == 0.0:
         return np.zeros((3 * spec.n, 3 * spec.n))
-    # only the volume terms see velocities (the lead): differentiate the law without the
-    # velocity-independent edge and repulsion terms (the same D, at a fraction of the cost)
-    vol_only = replace(spec, edges=np.zeros((0, 2), int), distances_m=np.zeros(0),
-                       repulsion_range_m=np.zeros((spec.n, spec.n)))
-    return _jacobian(vol_only, replace(gains, k_a=0.0, k_r=0.0), h_mps, wrt="p")
+    # only the volume terms see velocities (the lead): each tuple's terms differenced on its
+    # own four agents' velocities (the same D as differencing the whole law, O(tuples))
+    return volume_term_jacobian(spec, gains, np.asarray(spec.target_enu_m, float), "p", h_mps)
 
 
 def _jacobian(spec: FormationSpec, gains: Gains, h: float, wrt: str) -> np.ndarray:

@@ -627,3 +627,58 @@ def pair_force_jacobians(
             J[:, :, c] = (force(xp) - force(xm)) / (2.0 * h_m)
         out.append((a, b, J))
     return out
+
+
+def volume_term_jacobian(
+    spec: FormationSpec, gains: Gains, q: np.ndarray, wrt: str = "q", h: float = 1e-6
+) -> np.ndarray:
+    """(3N, 3N) Jacobian of the volume terms of :func:`view_control_parts` (every agent's own
+    view, ``q_seen = q_own = q``, at rest) w.r.t. every position (``wrt = "q"``, 1/s^2) or
+    velocity (``"p"``, 1/s: the volume lead) coordinate; rows and columns agent-major, ENU.
+
+    ``q``: (N, 3) ENU m. Central differences of step ``h`` (m or m/s), each (tuple, slot) term
+    differenced on the 12 coordinates of its own four agents only: O(tuples), where
+    differencing the whole law costs O(N x tuples). The same numbers as differencing the law
+    (the terms of other tuples cancel exactly there), up to the order of the final sums."""
+    if wrt not in ("q", "p"):
+        raise ValueError(f"volume_term_jacobian: wrt must be 'q' or 'p', not {wrt!r}")
+    n = spec.n
+    J = np.zeros((3 * n, 3 * n))
+    vt = _view_table(spec, None)
+    if not len(vt.tup) or gains.k_v == 0.0:
+        return J
+    q = np.asarray(q, float)
+    R = len(vt.tup)
+    d = np.zeros((24, 4, 3))  # perturbation 2 * (3 v + c) + (0: +h, 1: -h)
+    for v in range(4):
+        for c in range(3):
+            d[2 * (3 * v + c), v, c] = h
+            d[2 * (3 * v + c) + 1, v, c] = -h
+    P0 = q[vt.tup]  # (R, 4, 3)
+    if wrt == "q":
+        P = P0[:, None] + d[None]  # (R, 24, 4, 3)
+        V = np.zeros_like(P)
+    else:
+        P = np.broadcast_to(P0[:, None], (R, 24, 4, 3))
+        V = np.broadcast_to(d[None], (R, 24, 4, 3))
+    r = np.arange(R)
+    mine = P[r, :, vt.slot]  # (R, 24, 3) the own position
+    own = [(vt.slot == v)[:, None, None] for v in range(4)]
+    X = [np.where(own[v], 0.0, P[:, :, v] - mine) for v in range(4)]
+    grads = volume_gradients(*X)
+    g = sum(np.where(own[v], grads[v], 0.0) for v in range(4))
+    a_now = np.einsum("...k,...k->...", X[1] - X[0], cross(X[2] - X[0], X[3] - X[0]))
+    err = a_now / 6.0 - vt.alpha[:, None]
+    lead = float(gains.volume_lead_s)
+    if lead > 0.0:
+        rate = sum(np.einsum("...k,...k->...", grads[v], V[:, :, v]) for v in range(4))
+        err = err + lead * np.nan_to_num(rate)
+    w = -gains.k_v * volume_slope(err, gains)
+    G = w[..., None] * g
+    G = np.where(np.isfinite(G), G, 0.0).reshape(R, 12, 2, 3)
+    vals = (G[:, :, 0] - G[:, :, 1]) / (2.0 * h)  # (R, 12, 3): d G_row / d (agent v, coord c)
+    me = vt.tup[r, vt.slot]
+    rows = 3 * me[:, None, None] + np.arange(3)[None, None, :]  # (R, 1, 3)
+    cols = (3 * vt.tup[:, :, None] + np.arange(3)[None, None, :]).reshape(R, 12, 1)
+    np.add.at(J, (rows, cols), vals)
+    return J
