@@ -552,9 +552,11 @@ def decide(cfg: StepConfig, state: StepState, obs: Observation) -> Decision:
         else:
             u = _command(cfg, state, obs, step.control, sv, terms, closest, obs_v, bias)
         own_v = obs_v if obs_v is not None else vel
+        # GOTO_START / READY (the transit to the start points): the wider transit clearance
+        prm = fs.start_safety if step.control == Control.GOTO_START else fs.safety
         u = safe_command(
             u, cfg.index, obs.known_rel_m, own_v, obs.known_vel_mps, cfg.c_row_m,
-            cfg.max_accel_mps2, fs.safety,
+            cfg.max_accel_mps2, prm,
             z_m=float(pos[2]), z_min_m=z_min, z_max_m=cfg.geofence_max_alt_m,
         )
 

@@ -340,3 +340,24 @@ def test_altitude_constraint_values():
     assert b[1, 0] == 0.0 and np.isinf(b[1, 1])
     assert np.isinf(b[2, 0]) and b[2, 1] > AMAX  # climbing far below the ceiling: not binding
     np.testing.assert_array_equal(n[0], [[0, 0, -1.0], [0, 0, 1.0]])
+
+
+def test_a_pair_inside_the_gap_is_driven_apart_not_left_there() -> None:
+    """Two agents 0.3 m inside the clearance, not closing, the nominal command pulling agent 0
+    slowly towards agent 1: the filtered command separates them (a user's check: the filter
+    gives the clearance back, it does not only stop the approach)."""
+    prm = SafetyParams(margin_m=0.66)
+    c = np.array([0.5, 0.5])
+    rel = np.array([[np.nan] * 3, [0.5 + 0.66 - 0.3, 0.0, 0.0]])  # 0.3 m inside the gap
+    u = np.array([0.3, 0.2, 0.0])  # towards the other agent, and sideways
+    out = safe_command(u, 0, rel, np.zeros(3), np.zeros((2, 3)), c, AMAX, prm)
+    assert out[0] < 0.0  # away from agent 1
+    assert out[1] == pytest.approx(0.2, abs=1e-6)  # the sideways part is left alone
+    # once the pair separates at s* = min(1/s * 0.3 m, 0.5 m/s) = 0.3 m/s the command is free
+    vel = np.array([[0.0, 0.0, 0.0], [0.31, 0.0, 0.0]])
+    out2 = safe_command(u, 0, rel, vel[0], vel, c, AMAX, prm)
+    np.testing.assert_allclose(out2, u)
+    # outside the gap a pair that does not close gets no constraint (unchanged behaviour)
+    rel_out = np.array([[np.nan] * 3, [0.5 + 0.66 + 0.05, 0.0, 0.0]])
+    np.testing.assert_allclose(safe_command(u, 0, rel_out, np.zeros(3), np.zeros((2, 3)), c,
+                                            AMAX, prm), u)

@@ -223,3 +223,62 @@ def test_flight_model_flies_to_the_start_and_waits_for_the_barrier() -> None:
                         takeoff_m=tk)
     assert f.start_failed.all() and not f.converged.any()
     assert np.allclose(f.formation_start_s, 1.0)
+
+
+def test_transit_clearance_is_wider_and_keeps_the_starts_reachable() -> None:
+    """GOTO_START / READY keep 3 sigma of two estimates' relative error (the formation keeps
+    2 sigma), never less than the formation's clearance, never more than the starts allow."""
+    from companion.config import load_mission
+    from companion.control.setup import (
+        START_MARGIN_SIGMAS,
+        flight_setup,
+        relative_position_sigma_m,
+        start_safety_margin_m,
+    )
+
+    m = load_mission(PAPER)
+    fs = flight_setup(m, "realistic", "px4")
+    sigma = relative_position_sigma_m(m, "realistic", "px4")
+    assert fs.start_safety.margin_m == pytest.approx(START_MARGIN_SIGMAS * sigma)
+    assert fs.start_safety.margin_m > fs.safety.margin_m
+    assert fs.start_safety.reaction_s == fs.safety.reaction_s
+    # an ideal estimate: the formation's clearance, unchanged
+    ideal = flight_setup(m, "ideal", "px4")
+    assert ideal.start_safety.margin_m == ideal.safety.margin_m
+    # starts 1 m apart (0.5 m drones: 0.5 m of room): capped at room - 0.2 m, floored at margin
+    close = m.model_copy(update={"agents": [a.model_copy(update={"start": [float(k), 0.0, 5.0]})
+                                            for k, a in enumerate(m.agents)]})
+    assert start_safety_margin_m(close, 0.1, "realistic", "px4") == pytest.approx(0.3)
+    assert start_safety_margin_m(close, 0.66, "realistic", "px4") == pytest.approx(0.66)
+
+
+def test_transit_clearance_keeps_crossing_agents_apart_in_the_flight_model() -> None:
+    """pyramid10 on the realistic PX4 response from its take-off points: the transit to the
+    starts (8-10 agents crossing on EKF2-grade estimates) keeps every true pair margin > 0
+    (with the formation's 2-sigma clearance one of 20 runs touched: -0.14 m)."""
+    from companion.commands.simulate_flight import takeoff_points
+    from companion.config import load_mission
+    from companion.control.flightsim import FlightSimConfig, simulate_flight
+    from companion.control.setup import flight_setup
+    from companion.convergence import ConvergenceRule
+    from flightmodel.estimate import estimate_params
+    from flightmodel.response import response_params
+
+    m = load_mission(Path(__file__).resolve().parents[1] / "configs" / "pyramid10.toml")
+    fs = flight_setup(m, "realistic", "px4")
+    ph = m.phases
+    cfg = FlightSimConfig(rate_hz=float(m.mission.rate_hz), duration_s=2.0,
+                          max_speed_mps=float(m.limits.max_speed_mps),
+                          start_tolerance_m=float(ph.start_tolerance_m),
+                          start_settle_s=float(ph.start_settle_s),
+                          start_timeout_s=float(ph.takeoff_timeout_s))
+    q0 = np.array([a.start for a in m.agents], float)[None].repeat(20, axis=0)
+    r = simulate_flight(m.formation_spec(), fs.gains, fs.params, q0, fs.anchor_m,
+                        response_params("realistic", "px4"),
+                        estimate_params("auto", "px4", "realistic"), cfg,
+                        rule=ConvergenceRule.from_phases(ph),
+                        z_min_m=float(m.limits.geofence_min_alt_m),
+                        z_max_m=float(m.limits.geofence_max_alt_m), safety=fs.safety,
+                        start_safety=fs.start_safety, takeoff_m=takeoff_points(m, q0))
+    assert not r.start_failed.any()
+    assert (r.min_margin_start_true_m > 0.0).all()

@@ -31,6 +31,7 @@ _PER_RUN = (
     "min_alt_true_m", "converged", "convergence_time_s", "wrong_orientation",
     "final_dist_err_true_m", "final_dist_err_est_m", "final_vol_err_true_m3",
     "final_speed_rms_mps", "tail_amplitude_m", "formation_start_s", "start_failed",
+    "min_margin_start_true_m",
 )
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -76,7 +77,7 @@ def run_job(job: FlightJob) -> Any:
         seed=job.seed, rule=ConvergenceRule.from_phases(mission.phases),
         z_min_m=float(mission.limits.geofence_min_alt_m),
         z_max_m=float(mission.limits.geofence_max_alt_m),
-        first_run=job.first_run, safety=fs.safety,
+        first_run=job.first_run, safety=fs.safety, start_safety=fs.start_safety,
         takeoff_m=takeoff_points(mission, job.q0_m),
     )
 
@@ -169,6 +170,10 @@ def summary(res: Any) -> dict[str, Any]:
         "max_final_speed_mps": float(res.final_speed_rms_mps.max()),
         "start_failed": int(res.start_failed.sum()),
         "median_formation_start_s": float(np.median(res.formation_start_s)),
+        # GOTO_START and READY (from the end of the take-off to the run's barrier), truth
+        "min_margin_start_m": _opt(float(res.min_margin_start_true_m.min())),
+        "min_margin_start_p5_m": _opt(_pct(res.min_margin_start_true_m, 5)),
+        "start_collisions": int((res.min_margin_start_true_m <= 0.0).sum()),
     }
 
 
@@ -325,6 +330,9 @@ def print_flight_summary(console: Any, report: dict[str, Any], out: Path) -> Non
     t.add_row("per-run min margin p1 / p5 / p50 m",
               f"{report['min_margin_p1_m']:.3f} / {report['min_margin_p5_m']:.3f} / "
               f"{report['min_margin_p50_m']:.3f}")
+    if report.get("min_margin_start_m") is not None:
+        t.add_row("min true margin before the formation (GOTO_START, READY) m / p5",
+                  f"{report['min_margin_start_m']:.3f} / {report['min_margin_start_p5_m']:.3f}")
     t.add_row("max final distance error m, true / est",
               f"{report['max_final_distance_error_m']:.3f} / "
               f"{report['max_final_distance_error_est_m']:.3f}")

@@ -95,6 +95,8 @@ class FlightResult:
     dist_err_true_m: np.ndarray  # (R, T) the same on the truth
     converged_series: np.ndarray  # (R, T) the convergence criterion's state (estimates)
     min_margin_true_m: np.ndarray  # (R,) smallest pair margin r - c_ij over the run (truth)
+    min_margin_start_true_m: np.ndarray  # (R,) the same before the run's barrier (GOTO_START,
+    # READY; truth): +inf without a GOTO_START (runs started at the starts)
     min_alt_true_m: np.ndarray  # (R,) lowest altitude of any agent (truth)
     converged: np.ndarray  # (R,) bool: converged at the end
     convergence_time_s: np.ndarray  # (R,) from when it stayed converged; NaN if not
@@ -143,6 +145,7 @@ def simulate_flight(
     progress: Callable[[int, int], None] | None = None,
     first_run: int = 0,
     takeoff_m: np.ndarray | None = None,
+    start_safety: SafetyParams | None = None,
 ) -> FlightResult:
     """Simulate the flown loop of runs whose agents start the formation at ``q0_m`` (R, N, 3)
     (ENU m): from hover at ``takeoff_m`` ((N, 3) or (R, N, 3), ENU m: where the take-off
@@ -201,6 +204,7 @@ def simulate_flight(
     e_est, e_true, v_est, g_est, v_true = [], [], [], [], []
     traj_t, traj_e, traj_u = [], [], []
     min_margin = np.full(R, np.inf)
+    min_margin_start = np.full(R, np.inf)
     min_alt = np.full(R, np.inf)
     final_speed = np.full(R, np.nan)
     h = dt / sub
@@ -241,8 +245,16 @@ def simulate_flight(
                 # companion's own function (companion.step calls it for its row)
                 u[form] = view_formation_command(spec, gains, params, qe[form], qs[form],
                                                  v_own[form], vs[form], bias[form], anchor)
-        u = safe_commands_view(qe, qs, v_own, vs, u, c, params.max_accel_mps2, safety,
-                               z_min_m, z_max_m)
+        if start_safety is not None and not form.all():
+            # GOTO_START / READY rows filter with the start phase's clearance
+            u_f = safe_commands_view(qe, qs, v_own, vs, u, c, params.max_accel_mps2, safety,
+                                     z_min_m, z_max_m)
+            u_s = safe_commands_view(qe, qs, v_own, vs, u, c, params.max_accel_mps2,
+                                     start_safety, z_min_m, z_max_m)
+            u = np.where(form[..., None, None], u_f, u_s)
+        else:
+            u = safe_commands_view(qe, qs, v_own, vs, u, c, params.max_accel_mps2, safety,
+                                   z_min_m, z_max_m)
         sent(cs, u)
         hist = hist[1:] + [(qe.copy(), np.array(v_own, float))]
         if k % every == 0:
@@ -273,6 +285,11 @@ def simulate_flight(
                 np.minimum(min_margin, dmin, out=min_margin)
                 zmin = np.where(active, veh.p[..., 2].min(axis=-1), np.inf)
                 np.minimum(min_alt, zmin, out=min_alt)
+            pre = ~form  # GOTO_START / READY, before the run's barrier
+            if goto and pre.any():
+                d = np.linalg.norm(veh.p[:, ju, :] - veh.p[:, iu, :], axis=-1) - c_pairs
+                dmin = np.where(pre, d.min(axis=-1, initial=np.inf), np.inf)
+                np.minimum(min_margin_start, dmin, out=min_margin_start)
         k += 1
         if progress is not None:
             total = (int(start_k.max()) if not (start_k < 0).any() else k_timeout) + steps
@@ -317,6 +334,7 @@ def simulate_flight(
         dist_err_true_m=derr_true,
         converged_series=conv.T,
         min_margin_true_m=min_margin,
+        min_margin_start_true_m=min_margin_start,
         min_alt_true_m=min_alt,
         converged=conv_end,
         convergence_time_s=conv_t,

@@ -31,6 +31,8 @@ from flightmodel.response import ResponseParams, response_params
 ATTITUDE_LAG_S = 2.0 / 15.0
 #: neighbour delay assumed by the schedule: one control period plus transport, s
 TRANSPORT_DELAY_S = 0.005
+#: in GOTO_START / READY the clearance covers this many sigma (start_safety_margin_m)
+START_MARGIN_SIGMAS = 3.0
 #: the safety filter's clearance beyond c_ij covers this many sigma of the relative error of
 #: two vehicles' estimates (flightmodel.estimate.relative_position_sigma_m)
 ESTIMATE_MARGIN_SIGMAS = 2.0
@@ -49,6 +51,7 @@ class FlightSetup:
     response: ResponseParams  # the vehicle response the schedule assumed
     loop: LoopModel
     safety: SafetyParams  # the braking-distance filter's constants for this vehicle
+    start_safety: SafetyParams  # the same in GOTO_START / READY: the transit clearance
 
 
 def relative_position_sigma_m(mission: Any, response: str | None = None,
@@ -72,6 +75,27 @@ def safety_margin_m(mission: Any, response: str | None = None,
     sigma = relative_position_sigma_m(mission, response, autopilot)
     return max(DEFAULT_SAFETY.margin_m, 2.0 * float(mission.limits.collision_margin_m),
                ESTIMATE_MARGIN_SIGMAS * sigma)
+
+
+def start_safety_margin_m(mission: Any, margin_m: float, response: str | None = None,
+                          autopilot: str | None = None) -> float:
+    """Clearance (m) the safety filter keeps beyond c_ij in GOTO_START and READY (the transit
+    to the start points): :data:`START_MARGIN_SIGMAS` x the relative error of two estimates, but
+    never less than the formation's ``margin_m`` and never more than the starts allow (the
+    smallest start pair's clearance r - c_ij, less 0.2 m, so every start stays reachable).
+    In transit no formation needs the agents close, so the filter keeps them wider apart: the
+    2-sigma formation clearance let flown transits of 8-10 agents on EKF2-grade estimates
+    cross at 0.07-0.2 m of true margin (docs/benchmarks.md)."""
+    sigma = relative_position_sigma_m(mission, response, autopilot)
+    want = max(float(margin_m), START_MARGIN_SIGMAS * sigma)
+    starts = np.array([a.start for a in mission.agents], dtype=float)
+    diam = np.array([a.diameter_m for a in mission.agents], dtype=float)
+    n = len(starts)
+    if n < 2:
+        return want
+    iu, ju = np.triu_indices(n, 1)
+    room = (np.linalg.norm(starts[ju] - starts[iu], axis=-1) - 0.5 * (diam[iu] + diam[ju])).min()
+    return max(float(margin_m), min(want, float(room) - 0.2))
 
 
 def loop_model(mission: Any, response: ResponseParams, k_d: float) -> LoopModel:
@@ -140,5 +164,8 @@ def flight_setup(mission: Any, response: str | None = None,
         reaction_s=reaction_time_s(params.lag_s, lm.delay_s + 0.5 / lm.rate_hz,
                                    params.max_accel_mps2, resp.jerk_max_hor_mps3),
     )
+    start_safety = replace(safety, margin_m=start_safety_margin_m(
+        mission, safety.margin_m, response, autopilot))
     return FlightSetup(params=params, gains=g, scale=s, kappa=kappa, stability=st,
-                       anchor_m=anchor, response=resp, loop=lm, safety=safety)
+                       anchor_m=anchor, response=resp, loop=lm, safety=safety,
+                       start_safety=start_safety)

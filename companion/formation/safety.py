@@ -20,7 +20,15 @@ on a braking distance):
   allowance when B > 0, the full braking when B <= 0), so that two agents both running the
   filter satisfy the pair's condition together, and one agent alone satisfies it if the
   other does not accelerate towards it (n . a_j >= 0). b is floored at -max_accel (full
-  braking is the most one agent can do). No constraint for v <= 0 (separating).
+  braking is the most one agent can do).
+- **inside the gap** (g < 0; the estimates or a disturbance put the pair closer than
+  c_ij + margin) a pair that does not close (v <= 0) must separate: with s = -v its separation
+  speed and s* = min(recovery_per_s (-g), recovery_speed_mps) the speed it should have, agent
+  i imposes n . a_i <= -(s* - s) / (2 recovery_time_s) while s < s* (its half of the pair's
+  s' = (s* - s) / recovery_time_s), floored at -max_accel; no constraint once s >= s*. Without
+  this rule a pair inside the gap kept its (noisy) closing speed at about zero and the nominal
+  command could walk it further in (flown GOTO_START on EKF2-grade estimates: 0.33 m inside a
+  0.66 m gap). No constraint for v <= 0 outside the gap (separating).
 
 The command is then the point closest to the nominal command ``u`` that satisfies every pair's
 n . a <= b and |a| <= max_accel (Dykstra's alternating projections, a fixed bounded number of
@@ -95,6 +103,9 @@ class SafetyParams:
     acceleration (:func:`reaction_time_s`). The barrier then counts the distance covered
     meanwhile: h = g - v reaction_s - v^2 / (2 a_b), and the bound becomes
     v' <= (gamma h - v) / (reaction_s + v / a_b) (the same as above for reaction_s = 0).
+    recovery_per_s (1/s), recovery_speed_mps (m/s), recovery_time_s (s): inside the gap, the
+    separation speed s* = min(recovery_per_s (-g), recovery_speed_mps) a pair is driven to,
+    with time constant recovery_time_s (module docstring).
     """
 
     margin_m: float = 0.1
@@ -104,6 +115,9 @@ class SafetyParams:
     tolerance_mps2: float = 1e-9
     alt_margin_m: float = 0.2
     reaction_s: float = 0.0
+    recovery_per_s: float = 1.0
+    recovery_speed_mps: float = 0.5
+    recovery_time_s: float = 0.5
 
     def __post_init__(self) -> None:
         if not 0.0 < self.brake_fraction <= 1.0:
@@ -114,6 +128,10 @@ class SafetyParams:
             raise ValueError(f"alt_margin_m {self.alt_margin_m}: use a value >= 0")
         if not 0.0 <= self.reaction_s <= 10.0:
             raise ValueError(f"reaction_s {self.reaction_s}: use a value in [0, 10] s")
+        if not (self.recovery_per_s >= 0.0 and self.recovery_speed_mps >= 0.0
+                and self.recovery_time_s > 0.0):
+            raise ValueError("recovery_per_s >= 0, recovery_speed_mps >= 0 and "
+                             "recovery_time_s > 0 are required")
 
 
 def reaction_time_s(lag_s: float, delay_s: float, max_accel_mps2: float,
@@ -171,6 +189,12 @@ def pair_constraints(
     b = np.minimum(big_b, 0.5 * big_b)
     b = np.maximum(b, -amax)
     b = np.where(closing & np.isfinite(b), b, np.inf)
+    # inside the gap and not closing: drive the separation speed up to s*
+    s_now = -v
+    s_star = np.minimum(params.recovery_per_s * np.maximum(-g, 0.0), params.recovery_speed_mps)
+    inside = ok & ~closing & (g < 0.0) & (s_now < s_star)
+    b_in = np.maximum(-(s_star - s_now) / (2.0 * params.recovery_time_s), -amax)
+    b = np.where(inside, b_in, b)
     return n, b
 
 
@@ -402,6 +426,13 @@ def _inactive(u, i, rel_pos_m, own_vel_mps, nbr_vel_mps, c_row, amax, params, al
         w = [_fin(vj[k]) - vi[k] for k in range(3)]
         v = -(n[0] * w[0] + n[1] * w[1] + n[2] * w[2])
         if not v > 0.0:
+            g = r - c - params.margin_m
+            if g < 0.0:
+                s_star = min(params.recovery_per_s * -g, params.recovery_speed_mps)
+                if -v < s_star:
+                    b = max(-(s_star + v) / (2.0 * params.recovery_time_s), -amax)
+                    if n[0] * ux + n[1] * uy + n[2] * uz - b > 1e-12:
+                        return False
             continue
         tau = params.reaction_s
         h = r - c - params.margin_m - v * tau - v * v / (2.0 * a_b)
