@@ -41,7 +41,7 @@ from companion import guidance, landing
 from companion.control import command as flown
 from companion.control.setup import FlightSetup
 from companion.convergence import ConvergenceTracker
-from companion.formation.safety import safe_command
+from companion.formation.safety import SafetyParams, safe_command
 from companion.formation.spec import FormationSpec, Gains
 from companion.mesh.table import PeerStatus, PeerView
 from companion.phases import (
@@ -234,6 +234,7 @@ class StepState:
     landed_since_s: float | None = None
     disarm_sent: bool = False
     steps: int = 0
+    slow_period_s: float = 0.0  # peak-hold of the loop period (decays: STALL_MEMORY_S)
 
     @property
     def commanding(self) -> bool:
@@ -554,6 +555,7 @@ def decide(cfg: StepConfig, state: StepState, obs: Observation) -> Decision:
         own_v = obs_v if obs_v is not None else vel
         # GOTO_START / READY (the transit to the start points): the wider transit clearance
         prm = fs.start_safety if step.control == Control.GOTO_START else fs.safety
+        prm = stall_safety(prm, state, obs.period_s, cfg.rate_hz)
         u = safe_command(
             u, cfg.index, obs.known_rel_m, own_v, obs.known_vel_mps, cfg.c_row_m,
             cfg.max_accel_mps2, prm,
@@ -610,6 +612,30 @@ def decide(cfg: StepConfig, state: StepState, obs: Observation) -> Decision:
         override=sv.override,
         min_margin_m=margin,
     )
+
+
+#: time constant (s) over which a loop stall stops lengthening the filter's reaction time
+STALL_MEMORY_S = 2.0
+
+
+def stall_safety(prm: SafetyParams, state: StepState, period_s: float,
+                 rate_hz: float) -> SafetyParams:
+    """The safety filter's constants for this step: ``prm`` with its reaction time lengthened
+    by how late this companion's loop has recently been (s). A setpoint is held by the
+    autopilot until the next one, so a loop that ran every 300 ms instead of 20 ms reacts up to
+    280 ms later than the braking distance of ``prm.reaction_s`` counts (a starved host: loads
+    of 30 on 2 cores gave 200-500 ms periods and a pair closing at 2 m/s touched). The peak of
+    the recent periods is held and decays to the nominal period with time constant
+    :data:`STALL_MEMORY_S`, so a single stall makes the filter cautious for a while, not for one
+    step. Unchanged (``prm`` itself) while the loop keeps its rate."""
+    nominal = 1.0 / max(float(rate_hz), 1e-3)
+    p = float(period_s) if math.isfinite(period_s) else nominal
+    held = nominal + (state.slow_period_s - nominal) * math.exp(-max(p, 0.0) / STALL_MEMORY_S)
+    state.slow_period_s = max(p, held, nominal)
+    extra = min(state.slow_period_s - nominal, 1.0)
+    if extra <= 0.25 * nominal:
+        return prm
+    return dataclasses.replace(prm, reaction_s=min(prm.reaction_s + extra, 10.0))
 
 
 def record_sent(state: StepState, d: Decision, sent_mps2: np.ndarray | None) -> None:

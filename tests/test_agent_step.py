@@ -457,3 +457,26 @@ def test_landed_but_armed_is_disarmed_after_the_delay(rig):
     rig.step()
     assert "disarm" in rig.link.calls
     assert [e["detail"] for e in rig.events("disarm")] == ["landed but still armed: disarming"]
+
+
+def test_a_stalled_loop_lengthens_the_safety_filters_reaction_time() -> None:
+    """A companion whose loop ran 300 ms late brakes as if it reacts 280 ms later, for a while
+    after the stall too; at its nominal rate the filter's constants are left alone."""
+    from types import SimpleNamespace
+
+    from companion.formation.safety import SafetyParams
+    from companion.step import STALL_MEMORY_S, stall_safety
+
+    prm = SafetyParams(margin_m=0.66, reaction_s=0.2)
+    st = SimpleNamespace(slow_period_s=0.0)  # the one StepState field it keeps
+    for _ in range(50):
+        assert stall_safety(prm, st, 0.02, 50.0) is prm  # type: ignore[arg-type]
+    after = stall_safety(prm, st, 0.30, 50.0)
+    assert after.reaction_s == pytest.approx(0.2 + 0.28)
+    assert after.margin_m == prm.margin_m
+    # one nominal step later it is still cautious, and it forgets within a few time constants
+    assert stall_safety(prm, st, 0.02, 50.0).reaction_s > 0.2 + 0.27
+    steps = int(5 * STALL_MEMORY_S / 0.02)
+    for _ in range(steps):
+        out = stall_safety(prm, st, 0.02, 50.0)
+    assert out is prm
