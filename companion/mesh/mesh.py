@@ -1,7 +1,9 @@
 """The Zenoh mesh of one companion: own state out, watched agents in, liveliness, commands.
 
 Key space (``<p>`` = transport prefix, ``<m>`` = mission name):
-``<p>/<m>/agent/<id>/state`` (72-byte state message), ``<p>/<m>/alive/<id>`` (liveliness token),
+``<p>/<m>/agent/<id>/state`` (72-byte state message, every control step),
+``<p>/<m>/agent/<id>/state/slow`` (the same messages, at ``far_rate_hz``: see below),
+``<p>/<m>/alive/<id>`` (liveliness token),
 ``<p>/<m>/cmd`` (32-byte version-2 command message: nonce and send time, see
 :class:`~companion.mesh.messages.CommandGate`).
 
@@ -9,15 +11,29 @@ Session topology (see :func:`mesh_config_for`): zenoh >= 1.9 peers do not relay,
 each agent connects directly to every agent it watches (agent index i listens on
 ``tcp/127.0.0.1:(base_port + i)``); in client mode every agent connects to the router(s).
 
-Receive path: one subscriber per watched agent, on that agent's exact key (publishers only send
-to sessions that subscribe, so the cost stays O(N*k)), with a light callback that decodes and
-inserts into the locked :class:`~companion.mesh.table.NeighbourTable` (a struct unpack and a
-dict update, microseconds). A callback rather than a polled ``RingChannel(1)`` because every
-sample must be counted (a ring would silently overwrite a malformed sample by the next good
-one), the receive time must be stamped on arrival, and ages stay correct even when the loop does
-not poll. The callback's FIFO (256) sits between Zenoh's RX thread and the Python thread, so the
-RX thread is never blocked by a slow consumer. Commands are rare: they go to a polled
-``RingChannel`` (never blocks RX, no extra thread).
+Two rates (``MeshConfig.far_rate_hz`` > 0, ``[transport] far_rate_hz``): every agent publishes
+each state on ``.../state`` and, every 1 / far_rate_hz s (a deadline schedule), on
+``.../state/slow`` too; a phase change, a change of the CONVERGED bit and every state of a
+terminal phase also go on the slow key at once (the phase barrier and the hold logic see them
+without the far period's delay). The payload is the same 72-byte version-1 message (same seq),
+so the table's ordering rule holds across both keys. A subscriber watches each agent on exactly
+one of the two keys: :meth:`Mesh.set_full_rate` picks the full-rate ones (the rule is
+:mod:`companion.mesh.selection`); a switch declares the new subscriber before it undeclares the
+old one. Publishers only send to sessions that subscribe, so an agent receives k full-rate
+streams and N - 1 - k far ones: O(k) deliveries per period instead of O(N). The access control
+already allows ``<base>/agent/<i>/**`` to agent i, so the slow key needs no new rule. With
+``far_rate_hz`` = 0 there is no slow key and every watched agent is received at the full rate
+(the behaviour before).
+
+Receive path: one subscriber per watched agent, on that agent's exact key (full or slow), with a
+light callback that decodes and inserts into the locked
+:class:`~companion.mesh.table.NeighbourTable` (a struct unpack and a dict update, microseconds).
+A callback rather than a polled ``RingChannel(1)`` because every sample must be counted (a ring
+would silently overwrite a malformed sample by the next good one), the receive time must be
+stamped on arrival, and ages stay correct even when the loop does not poll. The callback's FIFO
+(256) sits between Zenoh's RX thread and the Python thread, so the RX thread is never blocked by
+a slow consumer. Commands are rare: they go to a polled ``RingChannel`` (never blocks RX, no
+extra thread).
 
 Shutdown: :meth:`Mesh.close` undeclares every subscriber explicitly before closing the session
 (a live callback subscriber otherwise hangs interpreter exit, zenoh-python #434); it is also
@@ -69,6 +85,7 @@ from companion.mesh.table import NeighbourTable, PeerView
 from companion.status import Health, Phase
 
 _FORBIDDEN_KEY_CHARS = set("/*$?#")
+_TERMINAL_PHASES = frozenset({Phase.LANDED, Phase.ABORTED, Phase.FAILSAFE})
 
 
 class MeshError(UserError):
@@ -101,6 +118,8 @@ class MeshConfig:
     ``operators``). None = plain TCP, no access control.
     ``command_window_ms``: an operator command is acted on only if its sender time is within
     this of the receiver's wall clock, and only once per nonce (:class:`CommandGate`).
+    ``far_rate_hz``: rate of the far-rate (slow) state key; 0 = no slow key, every watched
+    agent at the full rate (module docstring).
     """
 
     prefix: str
@@ -120,6 +139,7 @@ class MeshConfig:
     acl_ids: tuple[int, ...] = ()
     operators: tuple[str, ...] = (DEFAULT_OPERATOR,)
     command_window_ms: int = 5000
+    far_rate_hz: float = 0.0
 
     def __post_init__(self) -> None:
         for chunk in self.prefix.split("/"):
@@ -137,6 +157,8 @@ class MeshConfig:
             raise ValueError("max_future_ms must be > 0")
         if self.command_window_ms <= 0:
             raise ValueError("command_window_ms must be > 0")
+        if not 0.0 <= self.far_rate_hz <= 1000.0:
+            raise ValueError("far_rate_hz must be in [0, 1000] (0 = off)")
 
     # key expressions
     @property
@@ -147,6 +169,10 @@ class MeshConfig:
     def state_key(self, agent_id: int) -> str:
         """State key of ``agent_id``."""
         return f"{self.base_key}/agent/{agent_id}/state"
+
+    def slow_state_key(self, agent_id: int) -> str:
+        """Far-rate (slow) state key of ``agent_id``: ``.../agent/<id>/state/slow``."""
+        return f"{self.base_key}/agent/{agent_id}/state/slow"
 
     def alive_key(self, agent_id: int) -> str:
         """Liveliness token key of ``agent_id``."""
@@ -313,6 +339,7 @@ def mesh_config_for(
             acl_ids=tuple(ids),
             operators=tuple(t.operators),
             command_window_ms=int(getattr(t, "command_window_ms", 5000)),
+            far_rate_hz=float(getattr(t, "far_rate_hz", 0.0)),
         )
     except ValueError as exc:
         raise UserError(f"{src}: transport: {exc}; fix the mission name or [transport]") from None
@@ -372,11 +399,16 @@ class Mesh:
     foreign node cannot grow the table or slow a lookup (see :mod:`companion.mesh.table` for
     the sequence rule and what remains possible without authentication). ``cfg.agent_id`` 0 =
     operator: no state publisher, no liveliness token, but commands can be sent and liveliness
-    observed.
+    observed. ``full_rate_ids``: the watched agents received at the full rate from the start
+    (default all; only with ``cfg.far_rate_hz`` > 0 may others be far: :meth:`set_full_rate`).
     """
 
     def __init__(
-        self, cfg: MeshConfig, watch_ids: Iterable[int], known_ids: Iterable[int] | None = None
+        self,
+        cfg: MeshConfig,
+        watch_ids: Iterable[int],
+        known_ids: Iterable[int] | None = None,
+        full_rate_ids: Iterable[int] | None = None,
     ) -> None:
         self.cfg = cfg
         self.agent_id = cfg.agent_id
@@ -393,6 +425,15 @@ class Mesh:
         )
         self._lock = threading.Lock()
         self._poll_lock = threading.Lock()  # serialises command polling (dedupe state)
+        self._sub_lock = threading.Lock()  # serialises subscriber switches and close
+        self._far_period_ns = (
+            int(round(1e9 / cfg.far_rate_hz)) if cfg.far_rate_hz > 0 else 0
+        )
+        far_on = self._far_period_ns > 0 and full_rate_ids is not None
+        full = set(self.watch_ids) if not far_on else {int(x) for x in full_rate_ids or ()}
+        self._full: dict[int, bool] = {i: i in full for i in self.watch_ids}
+        self._next_slow_ns = 0
+        self._last_slow_key: tuple[int, bool] | None = None
         self._closed = False
         self._pid = os.getpid()
         self._seq = 0
@@ -409,13 +450,18 @@ class Mesh:
                 "commands_future",
                 "commands_obsolete",
                 "callback_errors",
+                "published_slow",  # states also put on the far-rate key
+                "received_full",  # state samples delivered on full-rate keys
+                "received_slow",  # state samples delivered on far-rate keys
+                "rate_switches",  # watched agents moved between the two rates
             ),
             0,
         )
         self._cmd_gate = CommandGate(cfg.command_window_ms * 1_000_000)
         self._alive_events: collections.deque[tuple[int, bool, int]] = collections.deque(maxlen=256)
-        self._subs: list[Any] = []
+        self._subs: dict[int, Any] = {}
         self._pub: Any = None
+        self._slow_pub: Any = None
         self._token: Any = None
         self._alive_sub: Any = None
         self._cmd_sub: Any = None
@@ -440,7 +486,9 @@ class Mesh:
         s = self._session
         cfg = self.cfg
         for aid in self.watch_ids:
-            self._subs.append(s.declare_subscriber(cfg.state_key(aid), self._state_cb(aid)))
+            self._subs[aid] = self._subscribe(aid, self._full[aid])
+            if not self._full[aid]:
+                self.neighbours.set_far(aid, True, self._far_period_ns)
         self._cmd_sub = s.declare_subscriber(cfg.cmd_key, zenoh.handlers.RingChannel(64))
         self._alive_sub = s.liveliness().declare_subscriber(
             cfg.alive_pattern, self._on_alive, history=True
@@ -452,18 +500,31 @@ class Mesh:
                 priority=zenoh.Priority.REAL_TIME,
                 express=True,
             )
+            if self._far_period_ns:
+                self._slow_pub = s.declare_publisher(
+                    cfg.slow_state_key(self.agent_id),
+                    congestion_control=zenoh.CongestionControl.DROP,
+                    priority=zenoh.Priority.REAL_TIME,
+                    express=True,
+                )
             self._token = s.liveliness().declare_token(cfg.alive_key(self.agent_id))
+
+    def _subscribe(self, aid: int, full: bool) -> Any:
+        key = self.cfg.state_key(aid) if full else self.cfg.slow_state_key(aid)
+        return self._session.declare_subscriber(key, self._state_cb(aid, full))
 
     # ---- callbacks (run on zenoh's Python callback threads; must never raise) -------------
 
-    def _state_cb(self, aid: int):
+    def _state_cb(self, aid: int, full: bool = True):
         table = self.neighbours
+        counter = "received_full" if full else "received_slow"
 
         def on_state(sample: zenoh.Sample) -> None:
             try:
                 rx_ns = time.monotonic_ns()
                 rx_wall = time.time_ns()
-                table.offer(aid, sample.payload.to_bytes(), rx_ns, rx_wall)
+                table.offer(aid, sample.payload.to_bytes(), rx_ns, rx_wall, full_rate=full)
+                self._bump(counter)
             except Exception:  # noqa: BLE001 - a callback must never raise
                 self._bump("callback_errors")
 
@@ -521,9 +582,11 @@ class Mesh:
     def publish(self, state: AgentState) -> bool:
         """Publish this agent's state (DROP, REAL_TIME, express). Never blocks for long.
 
-        Raises ValueError if ``state`` is not this agent's or not encodable (non-finite);
-        after :meth:`close` it is a no-op. A Zenoh error is counted in ``publish_errors``
-        and returns False; True once handed to Zenoh.
+        With a far rate, the same payload also goes on the slow key when its deadline is due,
+        the phase or the CONVERGED bit changed since the last slow put, or the phase is
+        terminal (module docstring). Raises ValueError if ``state`` is not this agent's or not
+        encodable (non-finite); after :meth:`close` it is a no-op. A Zenoh error is counted in
+        ``publish_errors`` and returns False; True once handed to Zenoh.
         """
         if state.agent_id != self.agent_id or self._pub is None:
             raise ValueError(f"state of agent {state.agent_id} published by agent {self.agent_id}")
@@ -536,7 +599,77 @@ class Mesh:
             self._bump("publish_errors")
             return False
         self._bump("published")
+        if self._slow_pub is not None:
+            self._publish_slow(state, payload)
         return True
+
+    def _publish_slow(self, state: AgentState, payload: bytes) -> None:
+        now = time.monotonic_ns()
+        key = (int(state.phase), bool(state.health & Health.CONVERGED))
+        due = now >= self._next_slow_ns
+        if not (due or key != self._last_slow_key or state.phase in _TERMINAL_PHASES):
+            return
+        if due:
+            self._next_slow_ns += self._far_period_ns
+            if self._next_slow_ns <= now:  # first put, or late by more than a period
+                self._next_slow_ns = now + self._far_period_ns
+        self._last_slow_key = key
+        try:
+            self._slow_pub.put(payload)
+        except zenoh.ZError:
+            self._bump("publish_errors")
+            return
+        self._bump("published_slow")
+
+    # ---- rates --------------------------------------------------------------------------
+
+    @property
+    def far_rate_hz(self) -> float:
+        """The far rate (Hz; 0: every watched agent is received at the full rate)."""
+        return self.cfg.far_rate_hz if self._far_period_ns else 0.0
+
+    @property
+    def full_rate_ids(self) -> frozenset[int]:
+        """The watched agents subscribed at the full rate now."""
+        with self._sub_lock:
+            return frozenset(i for i, f in self._full.items() if f)
+
+    def set_full_rate(self, ids: Iterable[int]) -> int:
+        """Receive the watched agents ``ids`` at the full rate and the others at the far rate.
+
+        A no-op without a far rate (everything is full-rate). For each agent that changes, the
+        new subscriber is declared before the old one is undeclared (no gap on this side); the
+        table keeps the far thresholds of an agent switched to the full rate until its first
+        full-rate sample (:meth:`NeighbourTable.set_far`). Ids not watched are ignored. Returns
+        the number of agents switched (counted in ``rate_switches``). Call it from one thread
+        (the control loop); a switch costs a subscriber declaration (tens of microseconds)."""
+        if not self._far_period_ns:
+            return 0
+        want = {int(i) for i in ids}
+        n = 0
+        with self._sub_lock:
+            if self._closed or not self._check_usable():
+                return 0
+            for aid, full in self._full.items():
+                new = aid in want
+                if new == full:
+                    continue
+                try:
+                    sub = self._subscribe(aid, new)
+                except zenoh.ZError:
+                    self._bump("callback_errors")
+                    continue
+                old, self._subs[aid] = self._subs[aid], sub
+                self._full[aid] = new
+                self.neighbours.set_far(aid, not new, self._far_period_ns)
+                try:
+                    old.undeclare()
+                except Exception:  # noqa: BLE001 - the new subscriber is in place
+                    pass
+                n += 1
+        if n:
+            self._bump("rate_switches", n)
+        return n
 
     # ---- reading ------------------------------------------------------------------------
 
@@ -689,7 +822,10 @@ class Mesh:
             self._closed = True
         if os.getpid() != self._pid:
             return  # a forked child must not touch the parent's session
-        items = [*self._subs, self._alive_sub, self._cmd_sub, self._token, self._pub]
+        with self._sub_lock:
+            subs = list(self._subs.values())
+            self._subs.clear()
+        items = [*subs, self._alive_sub, self._cmd_sub, self._token, self._pub, self._slow_pub]
         for obj in items:
             if obj is None:
                 continue
@@ -697,7 +833,6 @@ class Mesh:
                 obj.undeclare()
             except Exception:  # noqa: BLE001 - best effort; the session close follows
                 pass
-        self._subs.clear()
         try:
             self._session.close()
         except Exception:  # noqa: BLE001

@@ -41,7 +41,9 @@ a foreign node declares.
 
 Classification (per agent, at ``now_ns``): UNKNOWN (no sample, token never lost), FRESH (age
 <= stale_after), STALE (age <= lost_after), LOST (older, or its liveliness token disappeared
-after the latest sample arrived).
+after the latest sample arrived). An agent received at the far rate (:meth:`NeighbourTable.set_far`,
+see :mod:`companion.mesh.selection`) has both thresholds longer by its far period: one far
+period between samples is its normal gap, not staleness.
 """
 
 from __future__ import annotations
@@ -97,7 +99,10 @@ class PeerView:
     ``age_ns`` = now - monotonic receive time of the latest sample (None if none);
     ``alive`` = its liveliness token is present (None if never seen either way);
     ``latency_ns`` = receive wall time - sender ``t_ns`` of the latest sample (same-host or
-    clock-synced setups only).
+    clock-synced setups only);
+    ``slow`` = the agent is received at the far rate (its latest sample came on, or since it came
+    the agent was switched to, the far-rate stream: :meth:`NeighbourTable.set_far`); the stale
+    and lost thresholds of a far agent are longer by its far period.
     """
 
     agent_id: int
@@ -107,6 +112,7 @@ class PeerView:
     alive: bool | None
     status: PeerStatus
     latency_ns: int | None
+    slow: bool = False
 
     @property
     def usable(self) -> bool:
@@ -115,7 +121,8 @@ class PeerView:
 
 
 class _Entry:
-    __slots__ = ("state", "rx_ns", "rx_wall_ns", "alive", "lost_at_ns", "reset_pending")
+    __slots__ = ("state", "rx_ns", "rx_wall_ns", "alive", "lost_at_ns", "reset_pending", "slow",
+                 "slack_ns", "pending_full")
 
     def __init__(self) -> None:
         self.state: AgentState | None = None
@@ -124,6 +131,9 @@ class _Entry:
         self.alive: bool | None = None
         self.lost_at_ns: int | None = None  # monotonic time the token disappeared
         self.reset_pending = False  # token lost since the last accepted sample
+        self.slow = False  # received at the far rate (or switched to full, no full sample yet)
+        self.slack_ns = 0  # added to the stale / lost thresholds while slow
+        self.pending_full = False  # switched to the full rate; slow until a full-rate sample
 
 
 class NeighbourTable:
@@ -182,11 +192,14 @@ class NeighbourTable:
         payload: bytes | bytearray | memoryview,
         rx_ns: int | None = None,
         rx_wall_ns: int | None = None,
+        full_rate: bool = True,
     ) -> bool:
         """Decode a payload received on agent ``key_agent_id``'s state key and insert it.
 
         Returns True if accepted. Never raises on bad payloads: they are counted and dropped.
         ``rx_ns`` (monotonic) and ``rx_wall_ns`` default to the table's clocks now.
+        ``full_rate``: it came on the full-rate key (False: the far-rate key); the first
+        full-rate sample after :meth:`set_far` (``far=False``) ends the far thresholds.
         """
         rx_ns = self._clock() if rx_ns is None else rx_ns
         rx_wall_ns = self._wall_clock() if rx_wall_ns is None else rx_wall_ns
@@ -198,7 +211,7 @@ class NeighbourTable:
                 self._counters[_REASON_COUNTER.get(exc.reason, "dropped_malformed")] += 1
                 self.last_drop_reason = str(exc)
             return False
-        return self._insert(state, rx_ns, rx_wall_ns, count_received=True)
+        return self._insert(state, rx_ns, rx_wall_ns, count_received=True, full_rate=full_rate)
 
     def insert(
         self, state: AgentState, rx_ns: int | None = None, rx_wall_ns: int | None = None
@@ -213,7 +226,8 @@ class NeighbourTable:
         rx_wall_ns = self._wall_clock() if rx_wall_ns is None else rx_wall_ns
         return self._insert(state, rx_ns, rx_wall_ns, count_received=True)
 
-    def _insert(self, s: AgentState, rx_ns: int, rx_wall_ns: int, count_received: bool) -> bool:
+    def _insert(self, s: AgentState, rx_ns: int, rx_wall_ns: int, count_received: bool,
+                full_rate: bool = True) -> bool:
         with self._lock:
             if count_received:
                 self._counters["received"] += 1
@@ -231,6 +245,9 @@ class NeighbourTable:
             e.rx_ns = rx_ns
             e.rx_wall_ns = rx_wall_ns
             e.reset_pending = False
+            if full_rate and e.pending_full:
+                e.pending_full = e.slow = False
+                e.slack_ns = 0
             self._counters["accepted"] += 1
             return True
 
@@ -273,23 +290,39 @@ class NeighbourTable:
                 e.reset_pending = True
         return True
 
+    def set_far(self, agent_id: int, far: bool, far_period_ns: int = 0) -> None:
+        """Record that ``agent_id`` is now received at the far rate (``far``, one sample per
+        ``far_period_ns``) or at the full rate. Far: its stale and lost thresholds grow by
+        ``far_period_ns`` at once (its latest sample is fresh; the next one is due within a far
+        period). Full: they stay longer until the first full-rate sample arrives (the far
+        sample in the table keeps its far thresholds; a full-rate stream that never comes
+        ages it out: stale, then lost, at the far thresholds). Unknown ids are ignored."""
+        with self._lock:
+            e = self._entries.get(agent_id)
+            if e is None:
+                return
+            if far:
+                e.slow, e.pending_full, e.slack_ns = True, False, max(0, int(far_period_ns))
+            elif e.slow:
+                e.pending_full = True
+
     # ---- reading -------------------------------------------------------------------------
 
     def _view(self, agent_id: int, e: _Entry, now_ns: int, stale_after_ns: int) -> PeerView:
         if e.state is None or e.rx_ns is None:
             status = PeerStatus.LOST if e.alive is False else PeerStatus.UNKNOWN
-            return PeerView(agent_id, None, None, None, e.alive, status, None)
+            return PeerView(agent_id, None, None, None, e.alive, status, None, e.slow)
         age = now_ns - e.rx_ns
         if e.alive is False and e.lost_at_ns is not None and e.rx_ns <= e.lost_at_ns:
             status = PeerStatus.LOST
-        elif age > self.lost_after_ns:
+        elif age > self.lost_after_ns + e.slack_ns:
             status = PeerStatus.LOST
-        elif age > stale_after_ns:
+        elif age > stale_after_ns + e.slack_ns:
             status = PeerStatus.STALE
         else:
             status = PeerStatus.FRESH
         latency = None if e.rx_wall_ns is None else e.rx_wall_ns - e.state.t_ns
-        return PeerView(agent_id, e.state, e.rx_ns, age, e.alive, status, latency)
+        return PeerView(agent_id, e.state, e.rx_ns, age, e.alive, status, latency, e.slow)
 
     def view(self, agent_id: int, now_ns: int | None = None) -> PeerView:
         """The view of one agent at ``now_ns`` (monotonic ns; default now)."""
