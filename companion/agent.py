@@ -50,9 +50,12 @@ from collections.abc import Coroutine
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
+import numpy as np
+
 from companion.convergence import ConvergenceRule, ConvergenceTracker
 from companion.flightlog import FlightLog
 from companion.mesh.messages import AgentState
+from companion.mesh.selection import SelectionParams, always_full, full_rate_mask
 from companion.mesh.table import PeerView
 from companion.phases import Action, PhaseMachine, PhaseTimeouts
 from companion.status import Health, Phase
@@ -173,6 +176,17 @@ class Agent:
         self._last_publish: Any = None
         self._summary_written = False
         self.on_signal = str(getattr(mission.phases, "on_signal", "hold"))
+        # which peers come at the full rate (companion.mesh.selection); the others at the far
+        # rate when the mesh has one
+        safety = self.cfg.flight.safety
+        self.selection = SelectionParams(
+            period_s=self.period_s,
+            max_accel_mps2=self.cfg.max_accel_mps2,
+            brake_mps2=safety.brake_fraction * self.cfg.max_accel_mps2,
+            reaction_s=safety.reaction_s,
+            safety_margin_m=safety.margin_m,
+        )
+        self._full_mask = always_full(self.cfg.spec, self.index)
 
     @property
     def phase(self) -> Phase:
@@ -190,7 +204,8 @@ class Agent:
             from companion.mesh.mesh import Mesh, mesh_config_for
 
             mcfg = mesh_config_for(self.mission, self.agent_id, self.zenoh_base_port)
-            self._mesh = Mesh(mcfg, watch_ids=self.cfg.peers)
+            full = [i for k, i in enumerate(self.cfg.ids) if self._full_mask[k]]
+            self._mesh = Mesh(mcfg, watch_ids=self.cfg.peers, full_rate_ids=full)
         if self._link is None:
             from companion.vehicle.link import open_link
             from companion.vehicle.sanitise import Plausibility
@@ -426,7 +441,22 @@ class Agent:
             link_events=link.events(),
             link_fault=link.fault(),
         )
+        self._select_rates(mesh, obs)
         return await self.act(decide(self.cfg, self.state, obs), t0)
+
+    def _select_rates(self, mesh: AgentMesh, obs: Any) -> None:
+        """Move the peers between the full and the far rate (:mod:`companion.mesh.selection`)
+        from this step's view; a mesh without a far rate (or a test double) is left alone."""
+        setter = getattr(mesh, "set_full_rate", None)
+        if setter is None or not getattr(mesh, "far_rate_hz", 0.0) or obs.vel_mps is None \
+                or obs.known_age_s is None:
+            return
+        mask = full_rate_mask(self.cfg.spec, self.index, self.selection, obs.vel_mps,
+                              obs.known_rel_m, obs.known_vel_mps, obs.known_age_s,
+                              self._full_mask)
+        if not np.array_equal(mask, self._full_mask):
+            self._full_mask = mask
+            setter([i for k, i in enumerate(self.cfg.ids) if mask[k]])
 
     async def act(self, d: Decision, t0: float) -> tuple[bool, str] | None:
         """Do what ``d`` asks, in this order: the flight-log events, start the one-shot

@@ -190,6 +190,9 @@ class TransportSection(_Section):
     lost_after_ms: int = Field(1000, ge=10, le=600000)
     # operator commands: accepted within this of the receiver's clock, once per nonce
     command_window_ms: int = Field(5000, ge=100, le=600000)
+    # far agents (not neighbours, tuple partners or within reach: companion/mesh/selection.py)
+    # are received at this rate on agent/<id>/state/slow; 0 = every agent at the full rate
+    far_rate_hz: float = Field(5.0, ge=0.0, le=100.0)
     # authenticated mesh (docs/missions.md): "tls" = Zenoh over mutual TLS with the fleet's
     # certificates in keys_dir (relative to the mission file) + access control by identity
     security: Literal["none", "tls"] = "none"

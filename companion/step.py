@@ -250,7 +250,11 @@ class Observation:
     ``rel_m`` (N, 3): r_ij = q_j - q_i of the FRESH peers, NaN rows otherwise, own row 0
     (None without a position); ``known_rel_m`` / ``known_vel_mps`` (N, 3): positions relative
     to this agent and velocities of every peer with a fresh or stale sample (NaN otherwise);
-    ``nbr_age_ms``: age of each peer's latest sample (None if never heard); ``stale`` /
+    ``nbr_age_ms``: age of the latest sample of each peer received at the full rate (None if
+    never heard; the far-rate peers are not in it: their normal age is a far period);
+    ``known_age_s`` (N,): age of the sample behind each ``known_rel_m`` row (s, NaN where that
+    row is NaN); ``far``: the peers received at the far rate (:mod:`companion.mesh.selection`);
+    ``far_age_ms``: the oldest far-rate sample's age (None without one); ``stale`` /
     ``lost``: the peers in that state; ``commands``: operator commands (``land``, ``abort``);
     ``link_events``: the link's events drained this step; ``link_fault``: ``link.fault()``.
     """
@@ -273,6 +277,9 @@ class Observation:
     commands: tuple[str, ...] = ()
     link_events: tuple[str, ...] = ()
     link_fault: str | None = None
+    known_age_s: np.ndarray | None = None
+    far: frozenset[int] = frozenset()
+    far_age_ms: float | None = None
 
     @property
     def armed(self) -> bool:
@@ -370,6 +377,9 @@ def observe(
     nbr_age_ms: dict[int, float | None] = {}
     known_rel = np.full((n, 3), np.nan)
     known_vel = np.full((n, 3), np.nan)
+    known_age = np.full(n, np.nan)
+    far: set[int] = set()
+    far_age: float | None = None
     rel = None
     if pos is not None:
         rel = np.full((n, 3), np.nan)
@@ -387,17 +397,25 @@ def observe(
         peer_info[pid] = PeerInfo(
             status, st.pos_enu_m if st is not None else None, st.phase if st else None
         )
+        if v is not None and v.slow:
+            far.add(pid)
         if st is not None:
             peer_phases[pid] = st.phase
             converged[pid] = bool(st.health & Health.CONVERGED) and status == "fresh"
-            nbr_age_ms[pid] = v.age_ns * 1e-6 if v.age_ns is not None else None
+            age_ms = v.age_ns * 1e-6 if v.age_ns is not None else None
+            if not v.slow:
+                nbr_age_ms[pid] = age_ms
+            elif age_ms is not None:
+                far_age = age_ms if far_age is None else max(far_age, age_ms)
             if pos is not None and status in ("fresh", "stale"):
                 j = cfg.spec.index(pid)
                 known_rel[j] = st.pos_enu_m - pos
                 known_vel[j] = st.vel_enu_mps
+                if age_ms is not None:
+                    known_age[j] = age_ms * 1e-3
                 if v.status == PeerStatus.FRESH:
                     rel[j] = st.pos_enu_m - pos
-        else:
+        elif not far or pid not in far:
             nbr_age_ms[pid] = None
     return Observation(
         t_s=float(t_s),
@@ -418,6 +436,9 @@ def observe(
         commands=tuple(c for c in commands if c in ("land", "abort")),
         link_events=tuple(link_events),
         link_fault=link_fault,
+        known_age_s=known_age,
+        far=frozenset(far),
+        far_age_ms=far_age,
     )
 
 
@@ -553,7 +574,7 @@ def decide(cfg: StepConfig, state: StepState, obs: Observation) -> Decision:
             u = _command(cfg, state, obs, step.control, sv, terms, closest, obs_v, bias)
         own_v = obs_v if obs_v is not None else vel
         u = safe_command(
-            u, cfg.index, obs.known_rel_m, own_v, obs.known_vel_mps, cfg.c_row_m,
+            u, cfg.index, obs.known_rel_m, own_v, obs.known_vel_mps, aged_collision_row_m(cfg, obs),
             cfg.max_accel_mps2, fs.safety,
             z_m=float(pos[2]), z_min_m=z_min, z_max_m=cfg.geofence_max_alt_m,
         )
@@ -585,6 +606,8 @@ def decide(cfg: StepConfig, state: StepState, obs: Observation) -> Decision:
             dist_err=conv_d,
             vol_err=conv_v,
         )
+        if obs.far:  # the far-rate peers: how many, and their oldest sample (nbr_age_ms: full)
+            log_state.update(far=len(obs.far), far_age_ms=obs.far_age_ms)
     done = None
     final_publish = None
     if step.done:
@@ -608,6 +631,27 @@ def decide(cfg: StepConfig, state: StepState, obs: Observation) -> Decision:
         override=sv.override,
         min_margin_m=margin,
     )
+
+
+def aged_collision_row_m(cfg: StepConfig, obs: Observation) -> np.ndarray:
+    """The collision distances (N,) the safety filter uses this step (m): c_ij grown by how far
+    agent j can have moved since its sample beyond the delay the filter's reaction time already
+    counts (``delay_s`` = the loop model's neighbour delay + half a period): with
+    ``e = max(0, age - delay_s)``, ``c_ij + |p_j| e + a_max e^2 / 2`` (``p_j`` its velocity in
+    that sample, ``a_max`` = ``limits.max_accel_mps2``). A full-rate fresh sample (age about
+    one period) leaves c_ij unchanged; a far-rate or stale one is a ball that holds j now. So
+    the filter never takes an old view at face value."""
+    c = cfg.c_row_m
+    age = obs.known_age_s
+    if age is None:
+        return c
+    delay = float(cfg.flight.loop.delay_s) + 0.5 / cfg.rate_hz
+    with np.errstate(invalid="ignore"):
+        e = np.maximum(np.nan_to_num(age, nan=0.0) - delay, 0.0)
+    if not np.any(e > 0.0):
+        return c
+    speed = np.linalg.norm(np.nan_to_num(obs.known_vel_mps), axis=1)
+    return c + speed * e + 0.5 * cfg.max_accel_mps2 * e * e
 
 
 def record_sent(state: StepState, d: Decision, sent_mps2: np.ndarray | None) -> None:

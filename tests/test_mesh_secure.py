@@ -98,7 +98,8 @@ class Victim:
         b = cfg.base_key
         self._subs = [
             self.session.declare_subscriber(k, lambda s: self.got.append(str(s.key_expr)))
-            for k in (cfg.state_key(2), cfg.state_key(3), cfg.cmd_key)
+            for k in (cfg.state_key(2), cfg.state_key(3), cfg.slow_state_key(2),
+                      cfg.slow_state_key(3), cfg.cmd_key)
         ]
         self._subs.append(
             self.session.liveliness().declare_subscriber(
@@ -143,6 +144,26 @@ def test_certified_agents_exchange_state_and_liveliness(fleet) -> None:
         assert (2, False) in [(a, up) for a, up, _ in m1.poll_liveliness_events()]
 
 
+def test_certified_agents_exchange_far_rate_state(fleet) -> None:
+    mission, _, _ = fleet
+    assert mission.transport.far_rate_hz == 5.0
+    cfg1 = mesh_config_for(mission, 1, watch_ids=[2])
+    assert cfg1.far_rate_hz == 5.0
+    with Mesh(cfg1, [2], full_rate_ids=[]) as m1, \
+            Mesh(mesh_config_for(mission, 2, watch_ids=[1]), [1]) as m2:  # fmt: skip
+        assert m1.wait_for_peers([2], 10.0) == {2} and m1.full_rate_ids == frozenset()
+
+        def heard() -> bool:
+            m2.publish(m2.next_state((0.0, 2.0, 0.0), (0, 0, 0), Phase.FORMATION, Health.NONE))
+            time.sleep(0.02)
+            return m1.counters["received_slow"] >= 3
+
+        assert _until(heard, 10.0)
+        v = m1.table()[2]
+        assert v.slow and tuple(v.state.pos_enu_m) == (0.0, 2.0, 0.0)
+        assert m1.counters["received_full"] == 0
+
+
 @pytest.mark.parametrize("who", ["no certificate", "another CA", "plain tcp"])
 def test_a_node_outside_the_fleet_cannot_connect(fleet, who: str) -> None:
     mission, _, other = fleet
@@ -181,13 +202,16 @@ def test_agent_3_cannot_publish_agent_2_state_or_alive_nor_cmd(fleet) -> None:
             att.put(victim.cfg.state_key(2), _state(2, k + 1, (0.3, 0.0, 0.0)))
             att.put(victim.cfg.cmd_key, b"\x00" * 24)
             att.put(victim.cfg.state_key(3), _state(3, k + 1, (5.0, 0.0, 0.0)))
+            att.put(victim.cfg.slow_state_key(2), _state(2, k + 1, (0.3, 0.0, 0.0)))
+            att.put(victim.cfg.slow_state_key(3), _state(3, k + 1, (5.0, 0.0, 0.0)))
             time.sleep(0.02)
         # the link works: agent 3's own state and token arrive ...
         assert _until(lambda: victim.got.count(victim.cfg.state_key(3)) >= 15, 5.0), victim.got
+        assert _until(lambda: victim.got.count(victim.cfg.slow_state_key(3)) >= 15, 5.0)
         assert _until(lambda: victim.cfg.alive_key(3) in victim.alive, 5.0)
         time.sleep(0.3)
-        # ... but nothing it says on agent 2's keys or on cmd is delivered
-        assert set(victim.got) == {victim.cfg.state_key(3)}
+        # ... but nothing it says on agent 2's keys (full or far rate) or on cmd is delivered
+        assert set(victim.got) == {victim.cfg.state_key(3), victim.cfg.slow_state_key(3)}
         assert set(victim.alive) == {victim.cfg.alive_key(3)}
     finally:
         for t in tokens:
