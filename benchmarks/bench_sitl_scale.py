@@ -50,8 +50,12 @@ def lattice(n: int) -> np.ndarray:
     return pts[order[:n]]
 
 
-def mission_toml(n: int, rate_hz: float, hold_s: float, seed: int = 0) -> str:
-    """A mission of ``n`` agents on the lattice (see the module docstring)."""
+def mission_toml(n: int, rate_hz: float, hold_s: float, seed: int = 0,
+                 repulsion_range_m: float | None = None, far_rate_hz: float | None = None) -> str:
+    """A mission of ``n`` agents on the lattice (see the module docstring). ``repulsion_range_m``:
+    ``[controller] repulsion_range_m`` (None: the default, R_ij = the pair's distance in the
+    shape, so every pair is within reach in formation); ``far_rate_hz``: ``[transport]
+    far_rate_hz`` (None: the default)."""
     rng = np.random.default_rng(seed)
     shape = lattice(n)
     shape -= shape.mean(axis=0) * np.array([1.0, 1.0, 0.0])
@@ -87,6 +91,10 @@ def mission_toml(n: int, rate_hz: float, hold_s: float, seed: int = 0) -> str:
         "edges = [" + ", ".join(f"[{i}, {j}]" for i, j in edges) + "]",
         'volumes = "auto"',
     ]
+    if repulsion_range_m is not None:
+        lines += ["[controller]", f"repulsion_range_m = {repulsion_range_m}"]
+    if far_rate_hz is not None:
+        lines += ["[transport]", f"far_rate_hz = {far_rate_hz}"]
     return "\n".join(lines) + "\n"
 
 

@@ -119,6 +119,22 @@ _SIGNAL_ACT_PHASES = frozenset(
 SIGNAL_ACTION_TIMEOUT_S = 6.0  # bound of the hold / land request after a signal
 
 
+def selection_params(cfg: StepConfig, far_rate_hz: float = 0.0) -> SelectionParams:
+    """The full-rate rule's constants (:mod:`companion.mesh.selection`) of an agent: its
+    control period, ``limits.max_accel_mps2``, its safety filter's braking deceleration,
+    reaction time and margin (:class:`companion.formation.safety.SafetyParams`) and the far
+    period (``far_rate_hz``, Hz; 0: none)."""
+    safety = cfg.flight.safety
+    return SelectionParams(
+        period_s=1.0 / cfg.rate_hz,
+        max_accel_mps2=cfg.max_accel_mps2,
+        brake_mps2=safety.brake_fraction * cfg.max_accel_mps2,
+        reaction_s=safety.reaction_s,
+        safety_margin_m=safety.margin_m,
+        far_period_s=1.0 / far_rate_hz if far_rate_hz > 0 else 0.0,
+    )
+
+
 def default_mavlink_url(index: int) -> str:
     """PX4 SITL convention: agent index i listens on udpin://0.0.0.0:(14540 + i)."""
     return f"udpin://0.0.0.0:{14540 + index}"
@@ -178,14 +194,8 @@ class Agent:
         self.on_signal = str(getattr(mission.phases, "on_signal", "hold"))
         # which peers come at the full rate (companion.mesh.selection); the others at the far
         # rate when the mesh has one
-        safety = self.cfg.flight.safety
-        self.selection = SelectionParams(
-            period_s=self.period_s,
-            max_accel_mps2=self.cfg.max_accel_mps2,
-            brake_mps2=safety.brake_fraction * self.cfg.max_accel_mps2,
-            reaction_s=safety.reaction_s,
-            safety_margin_m=safety.margin_m,
-        )
+        self.selection = selection_params(
+            self.cfg, float(getattr(mission.transport, "far_rate_hz", 0.0)))
         self._full_mask = always_full(self.cfg.spec, self.index)
 
     @property

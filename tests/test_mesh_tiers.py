@@ -102,6 +102,24 @@ def test_speed_and_closing_speed_widen_the_bound() -> None:
     assert _mask(spec, rel, own_vel=np.array([2.0, 0.0, 0.0]))[3]
 
 
+def test_a_full_rate_view_goes_far_only_if_it_stays_clear_at_the_far_age() -> None:
+    """No flapping: a full-rate view is young, a far one up to a far period old; the way back
+    to the far rate is judged at that age."""
+    spec = _line()
+    p = SelectionParams(period_s=0.02, max_accel_mps2=4.0, brake_mps2=2.0, reaction_s=0.17,
+                        safety_margin_m=0.1, far_period_s=0.2)
+    rel = _rel_x([0.0, 2.0, 100.0, 2.83, 100.0, 100.0])  # the lattice's second shell
+    zero, age = np.zeros((6, 3)), np.full(6, 0.02)
+    far_now = full_rate_mask(spec, 0, p, np.zeros(3), rel, zero, age, np.zeros(6, bool))
+    cur = np.zeros(6, bool)
+    cur[3] = True
+    stay = full_rate_mask(spec, 0, p, np.zeros(3), rel, zero, age, cur)
+    assert not far_now[3] and stay[3]
+    # at 0.2 s of age (a far sample just before the next) the far agent comes in
+    assert full_rate_mask(spec, 0, p, np.zeros(3), rel, zero, np.full(6, 0.2),
+                          np.zeros(6, bool))[3]
+
+
 def test_hysteresis_and_unknown_rows_keep_the_current_rate() -> None:
     spec = _line()
     base = _rel_x([0.0, 2.0, 100.0, 100.0, 100.0, 100.0])
@@ -210,14 +228,17 @@ def test_a_far_agent_arrives_at_the_far_rate_and_a_near_one_at_the_full_rate(tri
             statuses.append(v.status)
 
     _pump({2: m2, 3: m3}, 0.3)
-    c0 = m1.counters
+    c0, p2, p3 = m1.counters, m2.counters["published"], m3.counters["published_slow"]
     _pump({2: m2, 3: m3}, 2.0, probe=probe)
+    time.sleep(0.05)
     c1 = m1.counters
     full = c1["received_full"] - c0["received_full"]
     slow = c1["received_slow"] - c0["received_slow"]
-    assert 70 <= full <= 101, full  # agent 2 at 50 Hz for 2 s
-    assert 7 <= slow <= 12, slow  # agent 3 at 5 Hz for 2 s
-    assert m3.counters["published_slow"] >= 10
+    sent_full = m2.counters["published"] - p2  # agent 2: every state, ~100 in 2 s
+    sent_slow = m3.counters["published_slow"] - p3  # agent 3's far-rate key: 5 Hz, ~10
+    assert sent_full >= 60 and 8 <= sent_slow <= 12, (sent_full, sent_slow)
+    assert 0.9 * sent_full <= full <= sent_full, (full, sent_full)  # only agent 2's stream
+    assert sent_slow - 1 <= slow <= sent_slow, (slow, sent_slow)  # only agent 3's far one
     # between its far samples agent 3 stays FRESH (its normal gap is a far period), marked slow
     assert statuses and all(s == PeerStatus.FRESH for s in statuses), set(statuses)
     assert m1.table()[3].slow and not m1.table()[2].slow
@@ -236,21 +257,26 @@ def test_switching_a_far_agent_to_the_full_rate_is_bounded(trio) -> None:
 
     t_switch[0] = time.monotonic()
     assert m1.set_full_rate([2, 3]) == 1
-    c0 = m1.counters
+    c0, p3 = m1.counters, m3.counters["published"]
     _pump({2: m2, 3: m3}, 1.0, probe=probe)
+    time.sleep(0.05)
     c1 = m1.counters
     assert m1.full_rate_ids == frozenset({2, 3})
     assert seen and seen[0] < SWITCH_S * 3, seen  # 0.01-0.03 s on an idle machine
     assert c1["received_slow"] - c0["received_slow"] <= 1
-    assert c1["received_full"] - c0["received_full"] >= 70  # both at 50 Hz for 1 s
+    sent3 = m3.counters["published"] - p3
+    # both at the full rate now: about twice agent 3's count (less its first few samples)
+    assert c1["received_full"] - c0["received_full"] >= 1.6 * sent3, (c1, sent3)
     assert c1["rate_switches"] == 1
     # and back: agent 3 far again, at the far rate
     assert m1.set_full_rate([2]) == 1
     _pump({2: m2, 3: m3}, 0.3)
-    c2 = m1.counters
+    c2, p3 = m1.counters, m3.counters["published_slow"]
     _pump({2: m2, 3: m3}, 1.0)
+    time.sleep(0.05)
     c3 = m1.counters
-    assert 3 <= c3["received_slow"] - c2["received_slow"] <= 7
+    sent = m3.counters["published_slow"] - p3
+    assert 4 <= sent <= 6 and sent - 1 <= c3["received_slow"] - c2["received_slow"] <= sent
     assert m1.table()[3].slow and m1.table()[3].status == PeerStatus.FRESH
 
 

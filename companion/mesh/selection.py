@@ -29,9 +29,11 @@ The rule (agent i, every other agent j, mission ENU m, s, m/s, m/s^2):
       range = max(R_ij, c_ij + m_s + v_w tau + v_w^2 / (2 a_b))
 
   (``m_s``, ``tau``, ``a_b``: the filter's margin, reaction time and braking deceleration,
-  :class:`companion.formation.safety.SafetyParams`). j is full-rate when
-  ``r_ij - margin <= range``, and goes back to the far rate only when
-  ``r_ij - margin > range + hysteresis_m`` (no flapping at the border).
+  :class:`companion.formation.safety.SafetyParams`). A far j becomes full-rate when
+  ``r_ij - margin <= range`` with its actual age; a full-rate j goes back to the far rate only
+  when ``r_ij - margin > range + hysteresis_m`` holds with the age its view will reach on the
+  far stream (``a = max(a, far_period_s)``): otherwise the short age of a full-rate view would
+  send it back at once and the far period's age bring it in again (flapping).
 
 The acceleration bound, not the speed limit, carries the proof: ``limits.max_accel_mps2`` is
 enforced on every command (the safety filter's last projection is on that ball), while
@@ -70,7 +72,7 @@ class SelectionParams:
     ``max_accel_mps2``: a_max; ``brake_mps2``: a_b, the safety filter's braking deceleration;
     ``reaction_s``: tau, the filter's reaction time; ``safety_margin_m``: m_s, the filter's
     clearance beyond c_ij; ``hysteresis_m``: the extra distance before going back to the far
-    rate."""
+    rate; ``far_period_s``: 1 / the far rate (the age a far view reaches between samples)."""
 
     period_s: float
     max_accel_mps2: float
@@ -79,12 +81,15 @@ class SelectionParams:
     safety_margin_m: float = 0.1
     switch_s: float = SWITCH_S
     hysteresis_m: float = 0.3
+    far_period_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.period_s > 0 and self.max_accel_mps2 > 0 and self.brake_mps2 > 0):
             raise ValueError("period_s, max_accel_mps2 and brake_mps2 must be > 0")
-        if min(self.reaction_s, self.safety_margin_m, self.switch_s, self.hysteresis_m) < 0:
-            raise ValueError("reaction_s, safety_margin_m, switch_s, hysteresis_m must be >= 0")
+        if min(self.reaction_s, self.safety_margin_m, self.switch_s, self.hysteresis_m,
+               self.far_period_s) < 0:
+            raise ValueError("reaction_s, safety_margin_m, switch_s, hysteresis_m, "
+                             "far_period_s must be >= 0")
 
 
 def always_full(spec: FormationSpec, index: int) -> np.ndarray:
@@ -122,19 +127,25 @@ def full_rate_mask(
     known = np.isfinite(x).all(axis=1) & np.isfinite(age)
     xs = np.where(known[:, None], x, 0.0)
     r = np.linalg.norm(xs, axis=1)
-    t = np.maximum(np.where(known, age, 0.0), 0.0) + params.period_s + params.switch_s
-    amax = params.max_accel_mps2
-    margin = (np.linalg.norm(v_own) + np.linalg.norm(w, axis=1)) * t + amax * t * t
     with np.errstate(invalid="ignore", divide="ignore"):
         unit = np.where((r > 1e-9)[:, None], xs / np.where(r > 1e-9, r, 1.0)[:, None], 0.0)
     closing = np.maximum(-np.einsum("ij,ij->i", unit, w - v_own), 0.0)
-    v_w = closing + 2.0 * amax * t
+    speeds = np.linalg.norm(v_own) + np.linalg.norm(w, axis=1)
     c = np.asarray(spec.collision_distance_m, float)[index]
-    reach = c + params.safety_margin_m + v_w * params.reaction_s + v_w * v_w / (
-        2.0 * params.brake_mps2)
-    rng = np.maximum(np.asarray(spec.repulsion_range_m, float)[index], reach)
-    gap = r - margin - rng
-    near = np.where(cur, gap <= params.hysteresis_m, gap <= 0.0)
+    big_r = np.asarray(spec.repulsion_range_m, float)[index]
+    amax = params.max_accel_mps2
+
+    def gap(a: np.ndarray) -> np.ndarray:
+        t = a + params.period_s + params.switch_s
+        margin = speeds * t + amax * t * t
+        v_w = closing + 2.0 * amax * t
+        reach = c + params.safety_margin_m + v_w * params.reaction_s + v_w * v_w / (
+            2.0 * params.brake_mps2)
+        return r - margin - np.maximum(big_r, reach)
+
+    a_now = np.maximum(np.where(known, age, 0.0), 0.0)
+    near = np.where(cur, gap(np.maximum(a_now, params.far_period_s)) <= params.hysteresis_m,
+                    gap(a_now) <= 0.0)
     out = np.where(known, near, cur) | always_full(spec, index)
     out[index] = False
     return out
