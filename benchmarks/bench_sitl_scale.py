@@ -12,7 +12,9 @@ held >= 95 % of the nominal rate and every agent's neighbour-age p99 stayed unde
 ``success`` (the mission's own verdict: converged, landed) is reported next to it.
 
 Run:  python benchmarks/bench_sitl_scale.py --agents 4 8 12 16 [--vehicle-mode auto|one|per-agent]
-      [--rate-hz 50] [--vehicle-tick-hz HZ]
+      [--rate-hz 50] [--vehicle-tick-hz HZ] [--repulsion-range-m R] [--far-rate-hz HZ]
+Also reported: Zenoh state deliveries per second per agent (``deliveries_per_agent_per_s``, from
+the companions' summary mesh counters ``received_full`` + ``received_slow``).
 Loopback only. Default ports: emulator instances from 12, Zenoh ports from 17740.
 """
 
@@ -116,9 +118,36 @@ def machine_busy() -> tuple[float, float]:
     return float(sum(v) - idle), float(sum(v))
 
 
+def deliveries_per_s(out: Path) -> list[float]:
+    """Per agent: Zenoh state samples delivered to it per second over its companion's life
+    (the summary's mesh counters ``received_full`` + ``received_slow``, or ``received`` from a
+    companion without them, over the time from its log's start line to its summary line)."""
+    rates = []
+    for log in sorted(out.glob("agent_*.jsonl")):
+        t0 = summ = None
+        for line in log.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue
+            if rec.get("type") == "start" and t0 is None:
+                t0 = rec.get("t")
+            elif rec.get("type") == "summary":
+                summ = rec
+        if t0 is None or summ is None or not summ.get("t") or summ["t"] <= t0:
+            continue
+        mesh = summ.get("mesh") or {}
+        got = mesh.get("received_full", 0) + mesh.get("received_slow", 0) or mesh.get(
+            "received", 0)
+        rates.append(got / (summ["t"] - t0))
+    return rates
+
+
 def run_one(n: int, args: argparse.Namespace, work: Path) -> dict:
     mission = work / f"lattice{n}.toml"
-    mission.write_text(mission_toml(n, args.rate_hz, args.hold_s))
+    mission.write_text(mission_toml(n, args.rate_hz, args.hold_s,
+                                    repulsion_range_m=args.repulsion_range_m,
+                                    far_rate_hz=args.far_rate_hz))
     out = work / f"run{n}"
     cmd = [
         sys.executable, "-m", "sim_bridge", "fly", str(mission), "--out", str(out),
@@ -178,6 +207,9 @@ def run_one(n: int, args: argparse.Namespace, work: Path) -> dict:
         "vehicles_in_one_process": rep.get("vehicles_in_one_process"),
         "convergence_time_s": rep.get("convergence_time_s"),
         "min_margin_m": rep.get("min_margin_m"),
+        "deliveries_per_agent_per_s": (
+            round(float(np.mean(deliv)), 1) if (deliv := deliveries_per_s(out)) else None),
+        "deliveries_per_agent_per_s_max": round(float(np.max(deliv)), 1) if deliv else None,
         "cpu_per_process_pct": {
             role: round(100.0 * float(np.mean(v)) / flight, 1) for role, v in by_role.items()
         },
@@ -216,19 +248,26 @@ def main() -> int:
                     help="emulator processes: sim-bridge fly's automatic choice (one process "
                     "from 8 agents), one swarm process, or one process per agent")
     ap.add_argument("--vehicle-tick-hz", type=float, default=None)
+    ap.add_argument("--repulsion-range-m", type=float, default=None,
+                    help="[controller] repulsion_range_m of the lattice (default: the mission "
+                    "default, R_ij = the pair's distance in the shape: every pair within reach)")
+    ap.add_argument("--far-rate-hz", type=float, default=None,
+                    help="[transport] far_rate_hz (default: the mission default; 0 = every "
+                    "agent at the full rate)")
     ap.add_argument("--keep", type=Path, default=None, help="keep the runs in this directory")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_sitl_") as tmp:
         work = args.keep or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
-        print(f"{'N':>3} {'ok':>5} {'rt':>5} {'min Hz':>7} {'age p99':>8} {'cpu':>5}  "
-              "cpu % per process (mean, of one core)  reason")  # fmt: skip
+        print(f"{'N':>3} {'ok':>5} {'rt':>5} {'min Hz':>7} {'age p99':>8} {'cpu':>5} "
+              f"{'deliv/s':>7}  cpu % per process (mean, of one core)  reason")  # fmt: skip
         for n in args.agents:
             r = run_one(n, args, work)
             print(
                 f"{n:>3} {str(r.get('success')):>5} {str(r.get('real_time')):>5} "
                 f"{r.get('min_rate_hz') or 0:7.1f} {r.get('max_nbr_age_p99_ms') or 0:8.1f} "
-                f"{r.get('machine_cpu_busy', 0):5.2f}  {r.get('cpu_per_process_pct')}  "
+                f"{r.get('machine_cpu_busy', 0):5.2f} "
+                f"{r.get('deliveries_per_agent_per_s') or 0:7.1f}  {r.get('cpu_per_process_pct')}  "
                 f"{r.get('reason')}",
                 flush=True,
             )
