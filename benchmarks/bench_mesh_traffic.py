@@ -20,6 +20,7 @@ mode ``all``: ``far_rate_hz = 0`` (every agent at the full rate, the behaviour b
 Run:  python benchmarks/bench_mesh_traffic.py --agents 4 8 16 32 [--rate-hz 50]
       [--far-rate-hz 5] [--modes far all] [--duration 10] [--procs 2]
       [--repulsion-range-m 2.5] [--base-port 19650]
+      python benchmarks/bench_mesh_traffic.py --rule-only --agents 4 8 16 32 64
 Loopback only; agent index k listens on base-port + k.
 """
 
@@ -46,6 +47,7 @@ def _pct(xs: list[float], q: float) -> float | None:
 
 
 def worker(args: argparse.Namespace) -> None:
+    import companion.control.setup as setup
     from companion.agent import Agent
     from companion.config import load_mission
     from companion.mesh import Mesh, install_signal_handlers, mesh_config_for
@@ -55,6 +57,10 @@ def worker(args: argparse.Namespace) -> None:
 
     install_signal_handlers()
     mission = load_mission(args.mission)
+    # the flown gains and schedule are the mission's, the same for every agent: compute them
+    # once per worker, not once per hosted agent (start-up time only)
+    one = setup.flight_setup(mission)
+    setup.flight_setup = lambda m, response=None, autopilot=None: one  # noqa: ARG005
     ids = [int(x) for x in args.ids.split(",")]
     log_dir = tempfile.mkdtemp(prefix="bench_traffic_")
     rng = np.random.default_rng(ids[0])
@@ -68,8 +74,12 @@ def worker(args: argparse.Namespace) -> None:
         hosted.append((ag, mesh, home))
     print(json.dumps({"ready": ids}), flush=True)
     sys.stdin.readline()  # "go"
+    t_wait = time.monotonic() + 60.0
     for ag, mesh, _ in hosted:
-        mesh.wait_for_peers(ag.cfg.peers, 30.0)
+        got = mesh.wait_for_peers(ag.cfg.peers, max(0.0, t_wait - time.monotonic()))
+        if len(got) < len(ag.cfg.peers):
+            print(f"agent {ag.agent_id}: {len(got)} of {len(ag.cfg.peers)} peers after 60 s",
+                  file=sys.stderr, flush=True)
     period = 1.0 / args.rate_hz
     t_next = time.monotonic()
     t_measure = t_next + args.warmup
@@ -128,6 +138,44 @@ def worker(args: argparse.Namespace) -> None:
     sys.stdin.readline()  # "stop": every worker measured; now close
     for _, mesh, _ in hosted:
         mesh.close()
+
+
+def rule_only(n: int, args: argparse.Namespace, work: Path) -> dict:
+    """The rule alone (no Zenoh): on the hovering lattice, with every far view at its oldest
+    (one far period), how many peers each agent takes at the full rate, and the deliveries per
+    period that implies: k + (N - 1 - k) far_rate / rate."""
+    from bench_sitl_scale import mission_toml
+
+    import companion.control.setup as setup
+    from companion.agent import selection_params
+    from companion.config import load_mission
+    from companion.mesh.selection import full_rate_mask
+    from companion.step import StepConfig
+
+    path = work / f"rule{n}.toml"
+    path.write_text(mission_toml(n, args.rate_hz, 15.0, repulsion_range_m=args.repulsion_range_m,
+                                 far_rate_hz=args.far_rate_hz))
+    mission = load_mission(path)
+    one = setup.flight_setup(mission)
+    real = setup.flight_setup
+    setup.flight_setup = lambda m, response=None, autopilot=None: one  # noqa: ARG005
+    try:
+        cfgs = [StepConfig.from_mission(mission, a.id) for a in mission.agents]
+    finally:
+        setup.flight_setup = real
+    q = np.array([a.start for a in mission.agents], float)
+    ks = []
+    for c in cfgs:
+        p = selection_params(c, args.far_rate_hz)
+        age = np.full(n, p.far_period_s + 0.01)
+        m = full_rate_mask(c.spec, c.index, p, np.zeros(3), q - q[c.index], np.zeros((n, 3)),
+                           age, np.zeros(n, bool))
+        ks.append(int(m.sum()))
+    per = [k + (n - 1 - k) * args.far_rate_hz / args.rate_hz for k in ks]
+    return {"agents": n, "full_rate_peers_mean": round(float(np.mean(ks)), 1),
+            "full_rate_peers_max": max(ks),
+            "deliveries_per_agent_per_period": round(float(np.mean(per)), 2),
+            "all_per_period": n - 1}  # fmt: skip
 
 
 def run(n: int, mode: str, args: argparse.Namespace, work: Path) -> dict:
@@ -207,12 +255,24 @@ def main() -> int:
                     help="[controller] repulsion_range_m of the lattice (the default of "
                     "bench_sitl_scale.py, R_ij = the shape distance, puts every pair in reach)")
     ap.add_argument("--base-port", type=int, default=19650)
+    ap.add_argument("--rule-only", action="store_true",
+                    help="no Zenoh: the rule's full-rate peers on the hovering lattice, every far "
+                    "view one far period old, and the deliveries per period they imply")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--mission", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--ids", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
         worker(args)
+        return 0
+    if args.rule_only:
+        with tempfile.TemporaryDirectory(prefix="bench_traffic_") as tmp:
+            print(f"{'N':>3} {'full peers mean/max':>19} {'deliv/period':>12} {'all':>4}")
+            for n in args.agents:
+                r = rule_only(n, args, Path(tmp))
+                print(f"{n:>3} {r['full_rate_peers_mean']:>14.1f}/{r['full_rate_peers_max']:<4} "
+                      f"{r['deliveries_per_agent_per_period']:>12.2f} {r['all_per_period']:>4}",
+                      flush=True)  # fmt: skip
         return 0
     with tempfile.TemporaryDirectory(prefix="bench_traffic_") as tmp:
         print(f"{'N':>3} {'mode':>4} {'deliv/s/agent':>13} {'max':>7} {'/period':>7} "
