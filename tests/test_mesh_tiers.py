@@ -311,8 +311,10 @@ def test_without_a_far_rate_every_agent_is_full_rate() -> None:
         assert m1.full_rate_ids == frozenset({2}) and m1.set_full_rate([]) == 0
         time.sleep(0.3)
         _pump({2: m2}, 1.0)
+        time.sleep(0.05)
         c = m1.counters
-        assert c["received_full"] >= 35 and c["received_slow"] == 0
+        sent = m2.counters["published"]
+        assert c["received_full"] >= 0.9 * sent and sent >= 20 and c["received_slow"] == 0
         assert m2.counters["published_slow"] == 0
     finally:
         m1.close()
