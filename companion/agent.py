@@ -50,9 +50,12 @@ from collections.abc import Coroutine
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
+import numpy as np
+
 from companion.convergence import ConvergenceRule, ConvergenceTracker
 from companion.flightlog import FlightLog
 from companion.mesh.messages import AgentState
+from companion.mesh.selection import SelectionParams, always_full, full_rate_mask
 from companion.mesh.table import PeerView
 from companion.phases import Action, PhaseMachine, PhaseTimeouts
 from companion.status import Health, Phase
@@ -116,6 +119,22 @@ _SIGNAL_ACT_PHASES = frozenset(
 SIGNAL_ACTION_TIMEOUT_S = 6.0  # bound of the hold / land request after a signal
 
 
+def selection_params(cfg: StepConfig, far_rate_hz: float = 0.0) -> SelectionParams:
+    """The full-rate rule's constants (:mod:`companion.mesh.selection`) of an agent: its
+    control period, ``limits.max_accel_mps2``, its safety filter's braking deceleration,
+    reaction time and margin (:class:`companion.formation.safety.SafetyParams`) and the far
+    period (``far_rate_hz``, Hz; 0: none)."""
+    safety = cfg.flight.safety
+    return SelectionParams(
+        period_s=1.0 / cfg.rate_hz,
+        max_accel_mps2=cfg.max_accel_mps2,
+        brake_mps2=safety.brake_fraction * cfg.max_accel_mps2,
+        reaction_s=safety.reaction_s,
+        safety_margin_m=safety.margin_m,
+        far_period_s=1.0 / far_rate_hz if far_rate_hz > 0 else 0.0,
+    )
+
+
 def default_mavlink_url(index: int) -> str:
     """PX4 SITL convention: agent index i listens on udpin://0.0.0.0:(14540 + i)."""
     return f"udpin://0.0.0.0:{14540 + index}"
@@ -176,6 +195,11 @@ class Agent:
         #: install the stop-signal handlers in run(); off when a host process flying several
         #: agents (``sitl.host``, SITL only) dispatches the signals to each of its agents
         self.handle_signals = True
+        # which peers come at the full rate (companion.mesh.selection); the others at the far
+        # rate when the mesh has one
+        self.selection = selection_params(
+            self.cfg, float(getattr(mission.transport, "far_rate_hz", 0.0)))
+        self._full_mask = always_full(self.cfg.spec, self.index)
 
     @property
     def phase(self) -> Phase:
@@ -193,7 +217,8 @@ class Agent:
             from companion.mesh.mesh import Mesh, mesh_config_for
 
             mcfg = mesh_config_for(self.mission, self.agent_id, self.zenoh_base_port)
-            self._mesh = Mesh(mcfg, watch_ids=self.cfg.peers)
+            full = [i for k, i in enumerate(self.cfg.ids) if self._full_mask[k]]
+            self._mesh = Mesh(mcfg, watch_ids=self.cfg.peers, full_rate_ids=full)
             from companion.mesh.doctor import DoctorInfo
             from companion.preflight import mission_sha256
 
@@ -440,7 +465,22 @@ class Agent:
             link_events=link.events(),
             link_fault=link.fault(),
         )
+        self._select_rates(mesh, obs)
         return await self.act(decide(self.cfg, self.state, obs), t0)
+
+    def _select_rates(self, mesh: AgentMesh, obs: Any) -> None:
+        """Move the peers between the full and the far rate (:mod:`companion.mesh.selection`)
+        from this step's view; a mesh without a far rate (or a test double) is left alone."""
+        setter = getattr(mesh, "set_full_rate", None)
+        if setter is None or not getattr(mesh, "far_rate_hz", 0.0) or obs.vel_mps is None \
+                or obs.known_age_s is None:
+            return
+        mask = full_rate_mask(self.cfg.spec, self.index, self.selection, obs.vel_mps,
+                              obs.known_rel_m, obs.known_vel_mps, obs.known_age_s,
+                              self._full_mask)
+        if not np.array_equal(mask, self._full_mask):
+            self._full_mask = mask
+            setter([i for k, i in enumerate(self.cfg.ids) if mask[k]])
 
     async def act(self, d: Decision, t0: float) -> tuple[bool, str] | None:
         """Do what ``d`` asks, in this order: the flight-log events, start the one-shot
