@@ -7,7 +7,8 @@ inequalities and a least-squares 3-D realisation of the distances (A3); volume t
 (degenerate, Cayley-Menger consistency with their six distances, joint realisability);
 rigidity (rank of the rigidity matrix extended by the volume rows, at a generic
 configuration, must be 3N-6); warnings for d/c < sqrt(3) (7.2) and k_v/k_a below the known
-spurious-minimum threshold (7.2); notes when more than one shape can satisfy the constraints
+spurious-minimum threshold (7.2) and for a volume tuple with no face of edges (it pins no
+fold); notes when more than one shape can satisfy the constraints
 (5.2, 7.4).
 """
 
@@ -617,6 +618,27 @@ def _uniqueness_notes(spec: FormationSpec, missing_edge_tuples: list[int]) -> _F
     return f
 
 
+def _check_loose_tuples(spec: FormationSpec) -> _Findings:
+    """Warn on a volume tuple none of whose four faces is a triangle of edges.
+
+    Such a tuple's alpha* fixes no agent's height over an edge-fixed face: it cannot pin a
+    fold of the distance graph, and a wide one (|alpha*| grows as size^3) adds a stiff volume
+    mode that lowers the flown gain schedule. The tetrahedral lattice of 8 agents
+    (docs/benchmarks.md) got one from volumes = "auto" and settled in a folded local minimum.
+    """
+    f = _Findings()
+    adj = spec.is_edge
+    for s, t in enumerate(spec.volumes):
+        if any(adj[a, b] and adj[a, c] and adj[b, c] for a, b, c in itertools.combinations(t, 3)):
+            continue
+        f.warnings.append(
+            f"volume tuple {spec.tuple_label(s)} has no face whose 3 pairs are edges: it pins "
+            "no fold of the shape and can leave a stable folded equilibrium (docs/benchmarks.md, "
+            "lattice8); choose tuples with an edge face (give volumes explicitly) or add edges"
+        )
+    return f
+
+
 def _check_spurious_minimum(
     spec: FormationSpec, gains: Gains
 ) -> tuple[_Findings, float | None]:
@@ -646,7 +668,8 @@ def validate(spec: FormationSpec, gains: Gains | None = None) -> ValidationRepor
 
     The checks run in this order, each adding its findings: gains, indices (nothing more is
     checked if they are out of range), edges, non-neighbours, connectivity, triangle
-    inequalities, volume tuples, realisability, rigidity, uniqueness notes, spurious minimum.
+    inequalities, volume tuples, realisability, rigidity, uniqueness notes, volume tuples
+    with no edge face, spurious minimum.
     """
     gains = gains or Gains()
     rep = ValidationReport()
@@ -673,6 +696,7 @@ def validate(spec: FormationSpec, gains: Gains | None = None) -> ValidationRepor
     rep.rigid = not rigidity.errors
     uniqueness = _uniqueness_notes(spec, missing_edge_tuples)
     uniqueness.add_to(rep)
+    _check_loose_tuples(spec).add_to(rep)
     rep.unique_shape_note = uniqueness.notes[0] if uniqueness.notes else None
     spurious, rep.spurious_threshold = _check_spurious_minimum(spec, gains)
     spurious.add_to(rep)
