@@ -55,6 +55,12 @@ FAILURE_GRACE_S = 10.0  # after one companion fails, time the others get to fini
 # failsafe: a companion that froze, then exited) gets to touch down before the emulators stop
 LANDING_WAIT_S = 60.0
 LANDING_MODES = ("LAND", "RTL")  # the emulator's mode names of an autopilot coming down
+#: modes in which an armed vehicle whose companion has exited has its companion-loss failsafe
+#: still due (PX4 offboard loss after COM_OF_LOSS_T, ArduCopter's GCS failsafe after
+#: FS_GCS_TIMEOUT): the run waits for it to land as for LAND / RTL (fault campaign run 97: a
+#: vehicle left hovering in GUIDED at 1.8 m when the emulators were stopped 1 s after its
+#: companion, 4 s before its failsafe)
+FAILSAFE_DUE_MODES = ("OFFBOARD", "GUIDED")
 STOP_GRACE_S = 10.0  # SIGTERM -> SIGKILL (a companion first commands HOLD/LAND, then closes)
 VEHICLE_READY_TIMEOUT_S = 30.0  # emulators print "... ready" once bound
 COMPANION_STAGGER_S = 0.25  # delay between companion starts
@@ -583,8 +589,9 @@ class Launcher:
     def vehicles_airborne(self) -> list[int]:
         """Agents whose emulated vehicle is alive and, by the last line of its truth log, armed
         in LAND or RTL (an autopilot failsafe bringing it down, or landed with its auto-disarm
-        still due); a vehicle hovering in HOLD waits for a pilot, not for the run, and a log
-        without the fields counts as down."""
+        still due) or in OFFBOARD / GUIDED (its companion-loss failsafe still due, once every
+        companion has exited); a vehicle hovering in HOLD waits for a pilot, not for the run,
+        and a log without the fields counts as down."""
         alive = {c.agent for c in self.children if c.role == "vehicle" and c.poll() is None}
         if any(c.role == "swarm" and c.poll() is None for c in self.children):
             alive = set(self.ids)
@@ -594,7 +601,7 @@ class Launcher:
                 continue
             last = _last_json_line(self.truth_path(agent))
             if (last is not None and last.get("armed") is True
-                    and last.get("mode") in LANDING_MODES):  # coming down, or auto-disarm due
+                    and last.get("mode") in LANDING_MODES + FAILSAFE_DUE_MODES):
                 out.append(agent)
         return out
 
