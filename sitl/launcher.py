@@ -589,19 +589,23 @@ class Launcher:
     def vehicles_airborne(self) -> list[int]:
         """Agents whose emulated vehicle is alive and, by the last line of its truth log, armed
         in LAND or RTL (an autopilot failsafe bringing it down, or landed with its auto-disarm
-        still due) or in OFFBOARD / GUIDED (its companion-loss failsafe still due, once every
-        companion has exited); a vehicle hovering in HOLD waits for a pilot, not for the run,
-        and a log without the fields counts as down."""
+        still due) or in OFFBOARD / GUIDED when its companion ended by itself (its
+        companion-loss failsafe still due); a vehicle hovering in HOLD waits for a pilot, not
+        for the run, and a log without the fields counts as down."""
         alive = {c.agent for c in self.children if c.role == "vehicle" and c.poll() is None}
         if any(c.role == "swarm" and c.poll() is None for c in self.children):
             alive = set(self.ids)
+        # a companion that ended by itself (not stopped by the launcher) leaves its vehicle to
+        # the autopilot's companion-loss failsafe
+        left = {c.agent for c in self.children if c.role == "companion"
+                and not c.stopped_by_launcher and c.exit_code is not None}
         out = []
         for agent in self.ids:
             if agent not in alive:
                 continue
             last = _last_json_line(self.truth_path(agent))
-            if (last is not None and last.get("armed") is True
-                    and last.get("mode") in LANDING_MODES + FAILSAFE_DUE_MODES):
+            modes = LANDING_MODES + (FAILSAFE_DUE_MODES if agent in left else ())
+            if (last is not None and last.get("armed") is True and last.get("mode") in modes):
                 out.append(agent)
         return out
 

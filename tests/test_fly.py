@@ -228,9 +228,10 @@ def test_bad_mission_file_is_one_line_and_exit_2(tmp_path: Path) -> None:
 
 
 def test_instance_range_is_checked(tmp_path: Path) -> None:
-    res = run_cli("sim-bridge", "fly", "configs/paper_tetrahedron.toml", "--instance-base", "37",
+    # instances 0..254 exist (sim_bridge.ports); 4 agents from 252 would need 252..255
+    res = run_cli("sim-bridge", "fly", "configs/paper_tetrahedron.toml", "--instance-base", "252",
                   "--out", str(tmp_path / "run"), timeout=60)  # fmt: skip
-    assert res.returncode == 2 and "--instance-base 37" in res.stderr
+    assert res.returncode == 2 and "--instance-base 252" in res.stderr, res.stderr
 
 
 def test_vehicle_homes_are_the_spawn_points_about_the_origin() -> None:
