@@ -246,12 +246,13 @@ def simulate_flight(
                 u[form] = view_formation_command(spec, gains, params, qe[form], qs[form],
                                                  v_own[form], vs[form], bias[form], anchor)
         if start_safety is not None and not form.all():
-            # GOTO_START / READY rows filter with the start phase's clearance
-            u_f = safe_commands_view(qe, qs, v_own, vs, u, c, params.max_accel_mps2, safety,
-                                     z_min_m, z_max_m)
-            u_s = safe_commands_view(qe, qs, v_own, vs, u, c, params.max_accel_mps2,
-                                     start_safety, z_min_m, z_max_m)
-            u = np.where(form[..., None, None], u_f, u_s)
+            # runs still in GOTO_START / READY filter with the transit clearance, the others
+            # with the formation's (each run filtered once)
+            for rows, prm in ((~form, start_safety), (form, safety)):
+                if rows.any():
+                    u[rows] = safe_commands_view(qe[rows], qs[rows], v_own[rows], vs[rows],
+                                                 u[rows], c, params.max_accel_mps2, prm,
+                                                 z_min_m, z_max_m)
         else:
             u = safe_commands_view(qe, qs, v_own, vs, u, c, params.max_accel_mps2, safety,
                                    z_min_m, z_max_m)

@@ -503,19 +503,14 @@ class Mesh:
             cfg.alive_pattern, self._on_alive, history=True
         )
         if self.agent_id:
-            self._pub = s.declare_publisher(
-                cfg.state_key(self.agent_id),
-                congestion_control=zenoh.CongestionControl.DROP,
-                priority=zenoh.Priority.REAL_TIME,
-                express=STATE_EXPRESS,
-            )
-            if self._far_period_ns:
-                self._slow_pub = s.declare_publisher(
-                    cfg.slow_state_key(self.agent_id),
-                    congestion_control=zenoh.CongestionControl.DROP,
-                    priority=zenoh.Priority.REAL_TIME,
-                    express=True,
-                )
+            def state_publisher(key: str) -> Any:
+                return s.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                           priority=zenoh.Priority.REAL_TIME,
+                                           express=STATE_EXPRESS)
+
+            self._pub = state_publisher(cfg.state_key(self.agent_id))
+            if self._far_period_ns:  # the far-rate key: the same message, the same QoS
+                self._slow_pub = state_publisher(cfg.slow_state_key(self.agent_id))
             self._token = s.liveliness().declare_token(cfg.alive_key(self.agent_id))
 
     def _subscribe(self, aid: int, full: bool) -> Any:
